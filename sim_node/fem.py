@@ -34,6 +34,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from sim_node import process as reference_process
+
+# The fast model's defaults are the reference process (config/process.yaml): the FE sections that
+# describe the same process take their defaults from there, so the two backends cannot drift apart.
+_REFERENCE = reference_process.ProcessConfig()
+
 OBSERVATION_FIELDS = ("punch_force_N", "blank_infeed_mm", "bh_offset_mm", "bhf_applied_kN")
 REWARD_FIELDS = ("infeed", "thickness")
 # CalculiX expands axisymmetric elements into a 2-degree wedge; printed reaction forces are the wedge's.
@@ -53,12 +59,13 @@ class FemConfigError(ValueError):
 class Geometry:
     """Reference geometry in mm (axis of symmetry = y, radius = x)."""
 
-    blank_radius_mm: float = 40.0
-    sheet_thickness_mm: float = 2.5
-    punch_radius_mm: float = 20.0
-    punch_edge_radius_mm: float = 6.0
-    die_opening_radius_mm: float = 22.5
-    die_edge_radius_mm: float = 6.0
+    blank_radius_mm: float = _REFERENCE.geometry.blank_radius_mm
+    sheet_thickness_mm: float = _REFERENCE.geometry.sheet_thickness_mm
+    punch_radius_mm: float = _REFERENCE.geometry.punch_radius_mm
+    punch_edge_radius_mm: float = _REFERENCE.geometry.punch_edge_radius_mm
+    die_opening_radius_mm: float = _REFERENCE.geometry.die_opening_radius_mm
+    die_edge_radius_mm: float = _REFERENCE.geometry.die_edge_radius_mm
+    # FE only (the fast model has no blank-holder profile).
     holder_inner_radius_mm: float = 22.5
     holder_round_mm: float = 6.0
 
@@ -69,9 +76,9 @@ class Material:
 
     youngs_modulus_MPa: float = 210000.0
     poisson_ratio: float = 0.3
-    ludwik_a_MPa: float = 410.0
-    ludwik_b_MPa: float = 480.0
-    ludwik_n: float = 0.45
+    ludwik_a_MPa: float = _REFERENCE.material.yield_stress_MPa
+    ludwik_b_MPa: float = _REFERENCE.material.hardening_MPa
+    ludwik_n: float = _REFERENCE.material.hardening_exponent
     max_plastic_strain: float = 1.0
     flow_curve_points: int = 21
 
@@ -112,12 +119,13 @@ class Solver:
 class Process:
     """Control schedule and reward definitions of the reference process."""
 
-    bhf_levels_kN: tuple[float, ...] = (20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 140.0)
-    stroke_mm: tuple[float, ...] = (2.0, 7.0, 13.0, 19.0, 25.0)
-    pre_stage_bhf_kN: float = 10.0
-    draw_in_bounds_mm: tuple[float, float] = (9.09, 10.74)
-    thickness_bounds_mm: tuple[float, float] = (1.85, 2.13)
-    reward_scale: float = 10.0
+    bhf_levels_kN: tuple[float, ...] = _REFERENCE.schedule.bhf_levels_kN
+    stroke_mm: tuple[float, ...] = _REFERENCE.schedule.stroke_mm
+    pre_stage_bhf_kN: float = _REFERENCE.schedule.prestage_bhf_kN
+    draw_in_bounds_mm: tuple[float, float] = (_REFERENCE.reward.draw_in_best_mm, _REFERENCE.reward.draw_in_worst_mm)
+    thickness_bounds_mm: tuple[float, float] = (_REFERENCE.reward.thickness_worst_mm,
+                                                _REFERENCE.reward.thickness_best_mm)
+    reward_scale: float = _REFERENCE.reward.scale
     # No damage model: a wall thinner than this fraction of the sheet counts as a torn (failed) part.
     max_thinning: float = 0.35
 
@@ -206,12 +214,62 @@ class FemConfig:
     def n_stages(self) -> int:
         return len(self.process.stroke_mm)
 
+    def reward_config(self) -> reference_process.RewardConfig:
+        """The reward bounds as the fast model's RewardConfig (one reward function serves both)."""
+        (best, worst), (thin, thick) = self.process.draw_in_bounds_mm, self.process.thickness_bounds_mm
+        return reference_process.RewardConfig(draw_in_best_mm=best, draw_in_worst_mm=worst, thickness_worst_mm=thin,
+                                              thickness_best_mm=thick, scale=self.process.reward_scale)
+
+    @classmethod
+    def for_process(cls, process_config: "reference_process.ProcessConfig",
+                    overrides: Mapping[str, Any] | None = None) -> "FemConfig":
+        """The FE config of the process a fast-model config describes, plus FE-only `overrides`
+        (mesh, solver, blank-holder profile, max_thinning); overriding a shared value is refused."""
+        shared = _shared_sections(process_config)
+        data = {name: dict(section) for name, section in (overrides or {}).items()}
+        for section, values in shared.items():
+            for key, value in values.items():
+                given = data.get(section, {}).get(key)
+                if given is not None and _plain_list(given) != _plain_list(value):
+                    raise FemConfigError(f"FE config '{section}.{key}' = {given!r} contradicts the process config "
+                                         f"({value!r}); set it there, where both backends read it")
+            data[section] = {**data.get(section, {}), **values}
+        return cls.from_dict(data)
+
+    def reference_mismatches(self, process_config: "reference_process.ProcessConfig") -> list[str]:
+        """The shared settings (geometry, material, schedule, reward bounds) where this FE config and a
+        fast-model config describe different processes, as 'section.key: fe vs process' lines."""
+        mine = self.to_dict()
+        return [f"{section}.{key}: {mine[section][key]!r} (FE) vs {value!r} (process)"
+                for section, values in _shared_sections(process_config).items() for key, value in values.items()
+                if _plain_list(mine[section][key]) != _plain_list(value)]
+
     def fingerprint(self) -> str:
         """Hash of every setting that changes a result (not the executable path, timeout or niceness)."""
         data = self.to_dict()
         for key in ("executable", "timeout_s", "nice", "threads"):
             data["solver"].pop(key)
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _plain_list(value: Any) -> Any:
+    return [float(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+
+def _shared_sections(pc: "reference_process.ProcessConfig") -> dict[str, dict[str, Any]]:
+    """The FE config values that a fast-model ProcessConfig fixes (same process, other names)."""
+    g, m, sch, r = pc.geometry, pc.material, pc.schedule, pc.reward
+    return {
+        "geometry": {name: getattr(g, name) for name in ("blank_radius_mm", "sheet_thickness_mm", "punch_radius_mm",
+                                                         "punch_edge_radius_mm", "die_opening_radius_mm",
+                                                         "die_edge_radius_mm")},
+        "material": {"ludwik_a_MPa": m.yield_stress_MPa, "ludwik_b_MPa": m.hardening_MPa,
+                     "ludwik_n": m.hardening_exponent},
+        "process": {"bhf_levels_kN": list(sch.bhf_levels_kN), "stroke_mm": list(sch.stroke_mm),
+                    "pre_stage_bhf_kN": sch.prestage_bhf_kN,
+                    "draw_in_bounds_mm": [r.draw_in_best_mm, r.draw_in_worst_mm],
+                    "thickness_bounds_mm": [r.thickness_worst_mm, r.thickness_best_mm], "reward_scale": r.scale},
+    }
 
 
 def _coerce(key: str, value: Any, default: Any) -> Any:
@@ -691,7 +749,7 @@ class FemResult:
     complete: bool = False  # True when the schedule covers every stage (rewards are defined)
 
     def rewards(self, config: FemConfig | None = None) -> np.ndarray:
-        """Terminal reward vector (infeed, thickness) on the 0..10 scale; zeros on failure or any negative."""
+        """Terminal reward vector (infeed, thickness) on the 0..10 scale (`reward_vector`)."""
         return reward_vector(self.rim_draw_in_mm, self.min_thickness_mm, self.failed, config)
 
     def to_dict(self) -> dict[str, Any]:
@@ -715,16 +773,10 @@ class FemResult:
 
 def reward_vector(rim_draw_in_mm: float, min_thickness_mm: float, failed: bool,
                   config: FemConfig | None = None) -> np.ndarray:
-    """The reference's terminal rewards scaled to 0..10: (material efficiency, thickness)."""
-    p = (config or FemConfig()).process
-    if failed or not (math.isfinite(rim_draw_in_mm) and math.isfinite(min_thickness_mm)):
-        return np.zeros(2)
-    lo_d, hi_d = p.draw_in_bounds_mm
-    lo_t, hi_t = p.thickness_bounds_mm
-    terms = np.array([1.0 - (rim_draw_in_mm - lo_d) / (hi_d - lo_d), (min_thickness_mm - lo_t) / (hi_t - lo_t)])
-    if np.any(terms < 0):
-        return np.zeros(2)
-    return p.reward_scale * terms
+    """Terminal rewards (material efficiency, thickness) of one FE part, by the project's one reward
+    function (`sim_node.process.terminal_rewards`): each term clipped into [0, 10], zeros when failed."""
+    reward = (config or FemConfig()).reward_config()
+    return reference_process.terminal_rewards(rim_draw_in_mm, min_thickness_mm, failed, reward)[0]
 
 
 def observables_from_states(states: Sequence[StageState], bhf_schedule_kN: Sequence[float], friction: float,

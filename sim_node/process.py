@@ -711,13 +711,26 @@ def _thinnest(st: _State) -> np.ndarray:
     return np.where(st.ring_volume > 0, t, np.inf).min(axis=1)
 
 
-def _rewards(cfg: ProcessConfig, draw_in: np.ndarray, thickness: np.ndarray, failed: np.ndarray) -> np.ndarray:
-    r = cfg.reward
+def terminal_rewards(draw_in_mm: Any, min_thickness_mm: Any, failed: Any, reward: RewardConfig | None = None) -> np.ndarray:
+    """The terminal reward vectors (n, 2) = (material efficiency, thickness), each term in [0, scale].
+
+    The one reward definition of the project: the fast model and the FE backend both score with it.
+    Each term is the reference's linear map of its bound interval, clipped into [0, 1] and scaled;
+    a failed (torn or unsolved) part, or a non-finite measure, scores the zero vector.
+    """
+    r = reward or RewardConfig()
+    draw_in = np.atleast_1d(np.asarray(draw_in_mm, dtype=float))
+    thickness = np.atleast_1d(np.asarray(min_thickness_mm, dtype=float))
+    zero = np.atleast_1d(np.asarray(failed, dtype=bool)) | ~np.isfinite(draw_in) | ~np.isfinite(thickness)
     infeed = 1.0 - (draw_in - r.draw_in_best_mm) / (r.draw_in_worst_mm - r.draw_in_best_mm)
     thick = (thickness - r.thickness_worst_mm) / (r.thickness_best_mm - r.thickness_worst_mm)
     rewards = r.scale * np.clip(np.stack([infeed, thick], axis=1), 0.0, 1.0)
-    rewards[failed] = 0.0
+    rewards[np.broadcast_to(zero, draw_in.shape)] = 0.0
     return rewards
+
+
+def _rewards(cfg: ProcessConfig, draw_in: np.ndarray, thickness: np.ndarray, failed: np.ndarray) -> np.ndarray:
+    return terminal_rewards(draw_in, thickness, failed, cfg.reward)
 
 
 def _pre_observation(cfg: ProcessConfig, n: int) -> np.ndarray:

@@ -229,8 +229,36 @@ def test_rewards_follow_the_reference_bounds():
     assert fem.reward_vector(9.09, 2.13, False) == pytest.approx([10.0, 10.0])
     assert fem.reward_vector(10.74, 1.85, False) == pytest.approx([0.0, 0.0])
     assert fem.reward_vector(9.915, 1.99, False) == pytest.approx([5.0, 5.0])
-    assert fem.reward_vector(11.0, 2.1, False).tolist() == [0.0, 0.0]  # a negative term zeroes both
+    # One reward function for both backends: each term clipped into [0, 10] (design decision 6).
+    assert fem.reward_vector(11.0, 2.1, False) == pytest.approx([0.0, 10 * 0.25 / 0.28])
+    assert fem.reward_vector(8.0, 2.5, False) == pytest.approx([10.0, 10.0])
     assert fem.reward_vector(9.5, 2.0, True).tolist() == [0.0, 0.0]  # failed part
+    assert fem.reward_vector(math.nan, 2.0, False).tolist() == [0.0, 0.0]  # unsolved
+
+
+def test_fe_and_fast_model_score_parts_with_the_same_function():
+    from sim_node.process import simulate_schedules, terminal_rewards
+
+    sim = simulate_schedules(np.array([[0] * 5, [6] * 5, [3, 1, 4, 1, 5]]), np.array([0.014, 0.14, 0.028]))
+    for k in range(3):
+        fe = fem.reward_vector(sim["rim_draw_in_mm"][k], sim["min_thickness_mm"][k], sim["failed"][k])
+        assert fe == pytest.approx(sim["rewards"][k])
+    assert terminal_rewards([9.09, 12.0], [2.13, 1.0], [False, False]).tolist() == [[10.0, 10.0], [0.0, 0.0]]
+
+
+def test_fe_config_describes_the_fast_models_process():
+    from sim_node.process import ProcessConfig
+
+    assert fem.FemConfig().reference_mismatches(ProcessConfig()) == []
+    other = ProcessConfig.from_dict({"geometry": {"sheet_thickness_mm": 2.0}, "reward": {"draw_in_worst_mm": 11.0}})
+    mismatches = fem.FemConfig().reference_mismatches(other)
+    assert len(mismatches) == 2 and mismatches[0].startswith("geometry.sheet_thickness_mm")
+    derived = fem.FemConfig.for_process(other, {"mesh": {"radial_elements": 20}})
+    assert derived.geometry.sheet_thickness_mm == 2.0 and derived.mesh.radial_elements == 20
+    assert derived.reward_config() == other.reward
+    assert derived.reference_mismatches(other) == []
+    with pytest.raises(fem.FemConfigError, match="geometry.sheet_thickness_mm"):
+        fem.FemConfig.for_process(other, {"geometry": {"sheet_thickness_mm": 2.5}})
 
 
 # -------------------------------------------------------------------------- cache with a fake solver
@@ -357,7 +385,8 @@ def _synthetic_rows() -> list[dict]:
     friction = np.array([0.028] * 7 + [0.056] * 7)
     sim = simulate_schedules(schedules, friction)
     for k, (sched, mu) in enumerate(zip(schedules, friction)):
-        row = {"run_id": f"r{k}", "kind": "constant", "friction": float(mu), "failed": False, "message": ""}
+        row = {"run_id": f"r{k}", "kind": "constant", "friction": float(mu), "failed": bool(sim["failed"][k]),
+               "message": ""}
         row.update({f"action_{s}": int(a) for s, a in enumerate(sched)})
         for f, name in enumerate(fv.OBSERVABLES):
             for s in range(1, 6):
@@ -432,6 +461,21 @@ def test_dataset_producer_records_each_run_and_resumes(tmp_path):
     assert (tmp_path / "fe" / "meta.json").read_text() == meta_before
 
 
+def test_dataset_with_parallel_jobs_records_the_same_runs(tmp_path):
+    exe = _fake_ccx(tmp_path, 'echo " *ERROR: increment size smaller than minimum"\nexit 201\n')
+    config = fem.FemConfig.from_dict({"solver": {"executable": exe, "nice": 0}, "mesh": CAX4_MESH})
+    serial = fv.produce_dataset(tmp_path / "a", limit=4, cache_dir=tmp_path / "ca", config=config, log=lambda _: None)
+    parallel = fv.produce_dataset(tmp_path / "b", limit=4, cache_dir=tmp_path / "cb", config=config,
+                                  log=lambda _: None, jobs=2)
+    # As JSON text: failed runs hold NaN, which never equals itself.
+    strip = lambda rows: sorted(json.dumps(dict(r, wall_s=0)) for r in rows)  # noqa: E731
+    assert strip(parallel) == strip(serial) and len(serial) == 4
+    assert strip(fv.load_runs(tmp_path / "b")) == strip(serial)
+    assert (tmp_path / "b" / "runs.csv").read_text().count("\n") == 5
+    with pytest.raises(ValueError, match="jobs"):
+        fv.produce_dataset(tmp_path / "c", config=config, jobs=0)
+
+
 def test_observables_from_stored_quadratic_output():
     # Quadratic CAX8 40 x 3, same stage as the CAX4 file: the element without locking pushes less.
     data = Path(__file__).parent / "data" / "fem_cax8_40x3_stage0.dat"
@@ -454,8 +498,7 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
     for r in rows:  # an FE that pushes 10 % harder than the fast model
         for k in range(1, 6):
             r[f"punch_force_N_{k}"] *= 1.1
-    (tmp_path / "fe").mkdir()
-    (tmp_path / "fe" / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    _write_dataset(tmp_path / "fe", rows)
     report = fv.validate(tmp_path / "fe", tmp_path / "out", do_calibrate=True,
                          calibrated_path=tmp_path / "calibrated.yaml", pareto_sample=50, max_nfev=12, n_starts=1)
     assert (tmp_path / "out" / "pareto_mu0.028.png").stat().st_size > 0
@@ -466,6 +509,26 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
     fitted = ProcessConfig.from_yaml(tmp_path / "calibrated.yaml")  # readable by the fast model
     assert fitted.calibration.flange_resistance_factor == pytest.approx(
         report["calibration"]["coefficients"]["flange_resistance_factor"])
+
+
+def _write_dataset(path: Path, rows: list[dict], config: fem.FemConfig | None = None) -> None:
+    path.mkdir()
+    (path / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    config = config or fem.FemConfig()
+    (path / "meta.json").write_text(json.dumps({"config": config.to_dict(), "fingerprint": config.fingerprint()}))
+
+
+def test_validate_refuses_a_fast_model_of_another_process_and_rescores_old_rewards(tmp_path):
+    from sim_node.process import ProcessConfig
+
+    rows = _synthetic_rows()
+    rows[0]["reward_infeed"] = 123.0  # scored by some other definition: the measures are the record
+    _write_dataset(tmp_path / "fe", rows)
+    with pytest.raises(fem.FemError, match="stroke_mm"):
+        fv.validate(tmp_path / "fe", tmp_path / "out",
+                    ProcessConfig.from_dict({"schedule": {"stroke_mm": [2.0, 7.0, 13.0, 19.0, 24.0]}}))
+    report = fv.validate(tmp_path / "fe", tmp_path / "out", pareto_sample=20)
+    assert report["before"]["errors"]["reward_infeed"]["max_abs"] < 1e-9
 
 
 def test_validate_without_runs_says_so(tmp_path):
