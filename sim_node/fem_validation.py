@@ -98,6 +98,32 @@ def load_runs(data_dir: str | Path) -> list[dict[str, Any]]:
     return rows
 
 
+def rescored(rows: Sequence[dict[str, Any]], config: fem.FemConfig) -> list[dict[str, Any]]:
+    """Rows with their reward columns recomputed from the measured draw-in and thickness by the one
+    reward function (`sim_node.process.terminal_rewards`); the geometry measures are the record."""
+    out = []
+    for row in rows:
+        rewards = fem.reward_vector(float(row["rim_draw_in_mm"]), float(row["min_thickness_mm"]), bool(row["failed"]),
+                                    config)
+        out.append({**row, "reward_infeed": float(rewards[0]), "reward_thickness": float(rewards[1])})
+    return out
+
+
+def dataset_config(data_dir: str | Path) -> fem.FemConfig:
+    """The FE config a dataset was produced with (its meta.json)."""
+    path = Path(data_dir) / "meta.json"
+    try:
+        return fem.FemConfig.from_dict(json.loads(path.read_text(encoding="utf-8"))["config"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise fem.FemError(f"{path}: cannot read the dataset's FE config ({exc!r})") from exc
+
+
+def _write_jsonl(data_dir: Path, rows: Sequence[dict[str, Any]]) -> None:
+    tmp = data_dir / ".runs.jsonl.tmp"
+    tmp.write_text("".join(json.dumps(row) + "\n" for row in rows), encoding="utf-8")
+    tmp.replace(data_dir / "runs.jsonl")
+
+
 def _write_csv(data_dir: Path, rows: Sequence[dict[str, Any]]) -> None:
     tmp = data_dir / ".runs.csv.tmp"
     with tmp.open("w", newline="", encoding="utf-8") as stream:
@@ -122,10 +148,26 @@ def _refuse_mixed_configs(out: Path, rows: Sequence[dict[str, Any]], config: fem
                            f"{config.fingerprint()}: choose another --out (or the config in {meta_path})")
 
 
+def _run_config(base: fem.FemConfig, run: PlannedRun) -> fem.FemConfig:
+    return fem.FemConfig.from_dict({**base.to_dict(), "mesh": {**base.to_dict()["mesh"], **dict(run.mesh)}})
+
+
+def _solve_planned(run: PlannedRun, base: dict[str, Any], cache_dir: str | Path | None) -> dict[str, Any]:
+    """One planned run in a worker process; returns the result as a dict (picklable, cheap)."""
+    simulator = fem.FemSimulator(_run_config(fem.FemConfig.from_dict(base), run), cache_dir=cache_dir)
+    return simulator.simulate_actions(list(run.actions), run.friction).to_dict()
+
+
 def produce_dataset(out: str | Path, limit: int | None = None, n_random: int = 39, seed: int = 0,
                     cache_dir: str | Path | None = None, config: fem.FemConfig | None = None,
-                    log=print) -> list[dict[str, Any]]:
-    """Run the planned FE runs not yet in `out/runs.jsonl` (at most `limit`), recording each at once."""
+                    log=print, jobs: int = 1) -> list[dict[str, Any]]:
+    """Run the planned FE runs not yet in `out/runs.jsonl` (at most `limit`), recording each at once.
+
+    With `jobs` > 1 that many runs solve at once in worker processes (ccx is single-threaded here, so
+    one job per core); this process alone writes the dataset, in the order the runs finish.
+    """
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     base = config or fem.FemConfig()
@@ -133,22 +175,41 @@ def produce_dataset(out: str | Path, limit: int | None = None, n_random: int = 3
             "mesh_check": MESH_CHECK, "plan": {"n_random": n_random, "seed": seed, "frictions": FRICTION_LEVELS}}
     rows = load_runs(out)
     _refuse_mixed_configs(out, rows, base)
+    if rows and (updated := rescored(rows, base)) != rows:  # rows scored by an older reward definition
+        rows = updated
+        _write_jsonl(out, rows)
+        _write_csv(out, rows)
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
     done = {row["run_id"] for row in rows}
     todo = [run for run in plan_runs(n_random, seed) if run.run_id not in done][:limit]
-    for k, run in enumerate(todo):
-        config = fem.FemConfig.from_dict({**base.to_dict(), "mesh": {**base.to_dict()["mesh"], **dict(run.mesh)}})
-        simulator = fem.FemSimulator(config, cache_dir=cache_dir)
-        start = time.monotonic()
-        result = simulator.simulate_actions(list(run.actions), run.friction)
-        row = _row(run, result, config)
+    start = time.monotonic()
+
+    def record(k: int, run: PlannedRun, result: fem.FemResult) -> None:
+        row = _row(run, result, _run_config(base, run))
         with (out / "runs.jsonl").open("a", encoding="utf-8") as stream:
             stream.write(json.dumps(row) + "\n")
         rows.append(row)
         _write_csv(out, rows)
         log(f"[{k + 1}/{len(todo)}] {run.run_id}: {'FAILED ' + result.message if result.failed else 'ok'} "
             f"draw-in {result.rim_draw_in_mm:.3f} mm, t_min {result.min_thickness_mm:.3f} mm, "
-            f"F5 {result.observations[-1, 0] / 1e3:.1f} kN ({time.monotonic() - start:.0f} s)")
+            f"F5 {result.observations[-1, 0] / 1e3:.1f} kN (solver {result.wall_s:.0f} s, "
+            f"{time.monotonic() - start:.0f} s elapsed)")
+
+    if jobs == 1:
+        for k, run in enumerate(todo):
+            record(k, run, fem.FemResult.from_dict(_solve_planned(run, base.to_dict(), cache_dir)))
+        return rows
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import multiprocessing
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_solve_planned, run, base.to_dict(), cache_dir): run for run in todo}
+        try:
+            for k, future in enumerate(as_completed(futures)):
+                record(k, futures[future], fem.FemResult.from_dict(future.result()))
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
     return rows
 
 
@@ -161,10 +222,11 @@ def main_dataset(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the random schedules")
     parser.add_argument("--cache", default=None, help="FE result cache directory (default $MORL_FEM_CACHE)")
     parser.add_argument("--config", default=None, help="FE config YAML (sections of sim_node.fem.FemConfig)")
+    parser.add_argument("--jobs", type=int, default=1, help="runs solved at once (one per core; default 1)")
     args = parser.parse_args(argv)
     try:
         config = fem.FemConfig.from_yaml(args.config) if args.config else fem.FemConfig()
-        produce_dataset(args.out, args.limit, args.random, args.seed, args.cache, config)
+        produce_dataset(args.out, args.limit, args.random, args.seed, args.cache, config, jobs=args.jobs)
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-dataset: {exc}", file=sys.stderr)
         return 1
@@ -391,6 +453,14 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
     rows = load_runs(data_dir)
     if not rows:
         raise fem.FemError(f"no FE runs in {Path(data_dir) / 'runs.jsonl'}: run morl-fe-dataset first")
+    from sim_node.process import ProcessConfig
+
+    fe_config = dataset_config(data_dir)
+    mismatches = fe_config.reference_mismatches(process_config or ProcessConfig())
+    if mismatches:
+        raise fem.FemError(f"the fast-model config describes another process than the FE dataset {data_dir}: "
+                           + "; ".join(mismatches))
+    rows = rescored(rows, fe_config)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     usable = [r for r in rows if solved(r) and r["kind"] != "mesh_check"]
