@@ -10,3 +10,6 @@
     resend_s: 1.0            # lockstep: re-send the pending observation after this long
     wait_for_agent_s: 0.0    # 0 = wait for a controller forever
     process_config_path: ""  # YAML of sim_node.process.ProcessConfig; "" = the defaults
+    backend: fast            # fast (reduced model) | fem (CalculiX FE reference: lockstep, minutes per stage)
+    fem_config_path: ""      # backend fem: FE-only settings (mesh, solver), e.g. data/fe/cax8/fem.yaml
+    fem_cache_dir: ""        # backend fem: result cache; "" = $MORL_FEM_CACHE or ~/.cache/morl_control/fem

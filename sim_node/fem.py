@@ -175,6 +175,22 @@ class FemConfig:
             raise FemConfigError(f"{path}: FE config must be a mapping")
         return cls.from_dict(data.get("fem", data))
 
+    @staticmethod
+    def read_overrides(path: str | os.PathLike) -> dict[str, Any]:
+        """The sections of an FE config YAML (at top level or under `fem:`), unvalidated, for `for_process`."""
+        import yaml
+
+        try:
+            with open(path, encoding="utf-8") as stream:
+                data = yaml.safe_load(stream) or {}
+        except yaml.YAMLError as exc:
+            raise FemConfigError(f"{path}: not valid YAML ({exc})") from exc
+        except OSError as exc:
+            raise FemConfigError(f"cannot read the FE config {path}: {exc.strerror}") from exc
+        if not isinstance(data, Mapping) or not isinstance(data.get("fem", data), Mapping):
+            raise FemConfigError(f"{path}: FE config must be a mapping")
+        return dict(data.get("fem", data))
+
     def to_dict(self) -> dict[str, Any]:
         """Plain nested dict (tuples as lists), round-trips through `from_dict`."""
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -844,7 +860,8 @@ class FemSimulator:
         except (OSError, ValueError, FemError):
             return None
 
-    def _store(self, result: FemResult) -> None:
+    def store(self, result: FemResult) -> None:
+        """Record a result under its prefix and friction (atomic; results solved elsewhere can be imported)."""
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         path = self._path(result.bhf_schedule_kN, result.friction)
         fd, tmp = tempfile.mkstemp(dir=self.cache_dir, prefix=".tmp_", suffix=".json")
@@ -871,14 +888,14 @@ class FemSimulator:
         if states is None:
             failed = FemResult(prefix, float(friction), np.full((len(prefix) + 1, 4), np.nan), math.nan, math.nan,
                                True, message, outcome.wall_s, outcome.increments, len(prefix) == self.config.n_stages)
-            self._store(failed)
+            self.store(failed)
             return failed
         model = build_model(self.config)
         result = None
         for length in range(1, len(prefix) + 1):
             result = observables_from_states(states[:length + 1], prefix[:length], friction, self.config, model)
             result.wall_s, result.increments = outcome.wall_s, outcome.increments
-            self._store(result)
+            self.store(result)
         assert result is not None
         return result
 
@@ -928,3 +945,83 @@ class FemEpisode:
             if last:
                 reward = result.rewards(self.simulator.config)
         return result.observations[-1].copy(), reward, self.done, info
+
+
+class FemProcess:
+    """The FE backend behind the fast model's interface (`DeepDrawingProcess`), one episode at a time.
+
+    The press node's `backend: fem`. Friction is drawn per episode from the process config's
+    distribution and the observations carry its measurement noise, from separate seeded streams as in
+    the fast model. A failed solve fails the episode: the remaining stages are not solved, their
+    observation is the last solved one repeated without noise, the reward is the zero vector and
+    `info['message']` holds the solver's message (never a number in place of a result).
+    """
+
+    def __init__(self, process_config: "reference_process.ProcessConfig | None" = None,
+                 fem_config: FemConfig | None = None, seed: int | None = None,
+                 cache_dir: str | os.PathLike | None = None, workdir: str | os.PathLike | None = None) -> None:
+        self.config = process_config or reference_process.ProcessConfig()
+        self.fem_config = fem_config or FemConfig.for_process(self.config)
+        mismatches = self.fem_config.reference_mismatches(self.config)
+        if mismatches:
+            raise FemConfigError("the FE config describes another process than the process config: "
+                                 + "; ".join(mismatches))
+        self.simulator = FemSimulator(self.fem_config, cache_dir=cache_dir, workdir=workdir)
+        friction_seed, noise_seed = np.random.SeedSequence(seed).spawn(2)
+        self._friction_rng = np.random.default_rng(friction_seed)
+        self._noise_rng = np.random.default_rng(noise_seed)
+        self._episode = FemEpisode(self.simulator)
+        self._failure: str | None = None  # the solver's message once a stage failed to solve
+        self._last_row = np.zeros(4)
+        self.stage = 0
+        self.n = 0
+
+    @property
+    def friction(self) -> np.ndarray:
+        if self._episode.friction is None:
+            raise RuntimeError("call reset() first")
+        return np.array([self._episode.friction])
+
+    def reset(self, n: int = 1, friction: Any = None) -> np.ndarray:
+        """Start one episode; returns the stage-0 observation (zeros, pre-stage BHF), shape (1, 4)."""
+        if n != 1:
+            raise ValueError(f"the FE backend runs one episode at a time (n = 1), got n = {n!r}")
+        if friction is None:
+            mu = float(reference_process.sample_friction(self.config, self._friction_rng, 1)[0])
+        else:
+            mu = float(np.asarray(friction, dtype=float).reshape(-1)[0])
+        row = self._episode.reset(mu)
+        self._failure, self._last_row, self.stage, self.n = None, row, 0, 1
+        return row[None, :]
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any]]:
+        """One stage with one action index: (obs (1, 4), reward (1, 2), done, info) as the fast model."""
+        n_stages = self.fem_config.n_stages
+        if self._episode.friction is None:
+            raise RuntimeError("call reset() before step()")
+        if self.stage >= n_stages:
+            raise RuntimeError(f"episode finished after {n_stages} stages; call reset()")
+        action = np.asarray(actions).reshape(-1)
+        if action.shape != (1,):
+            raise ValueError(f"the FE backend takes one action per step, got {np.asarray(actions).shape}")
+        actions_to_bhf([action[0]], self.fem_config)  # a bad index is refused before anything changes
+        self.stage += 1
+        done = self.stage == n_stages
+        info: dict[str, Any] = {"friction": self.friction}
+        if self._failure is None:
+            row, reward, _, step_info = self._episode.step(int(action[0]))
+            if not (step_info["failed"] and not np.all(np.isfinite(row))):
+                self._last_row = row
+                noisy = row + self._noise_rng.normal(size=row.shape) * self.config.noise_sigma
+                info.update(noise_free_observation=row[None, :], failed=np.array([bool(step_info["failed"])]),
+                            message=step_info["message"])
+                if done:
+                    info.update(rim_draw_in_mm=np.array([step_info["rim_draw_in_mm"]]),
+                                min_thickness_mm=np.array([step_info["min_thickness_mm"]]))
+                return noisy[None, :], np.asarray(reward, dtype=float)[None, :], done, info
+            self._failure = step_info["message"]
+        row = self._last_row
+        info.update(noise_free_observation=row[None, :], failed=np.array([True]), message=self._failure)
+        if done:
+            info.update(rim_draw_in_mm=np.array([math.nan]), min_thickness_mm=np.array([math.nan]))
+        return row[None, :].copy(), np.zeros((1, 2)), done, info

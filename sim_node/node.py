@@ -1,6 +1,8 @@
 """PressNode (entry point ``press``): the simulated deep-drawing press on ROS 2.
 
-Runs episodes back to back on :class:`sim_node.process.DeepDrawingProcess` (the one simulator core):
+Runs episodes back to back on :class:`sim_node.process.DeepDrawingProcess` (``backend: fast``, the
+one simulator core of live system and study) or on the CalculiX FE reference :class:`sim_node.fem.FemProcess`
+(``backend: fem``: lockstep only, each new BHF prefix one ccx run of minutes, repeated prefixes cached):
 publishes the observation before each control stage on ``press/observation``, waits for that stage's
 ``press/bhf_command``, simulates the stage, and publishes ``press/episode_result`` after the last one.
 
@@ -43,7 +45,11 @@ PRESS_PARAMETERS: dict[str, tuple[Any, str]] = {
     "resend_s": (1.0, "lockstep: re-send the pending observation after this long without a command"),
     "wait_for_agent_s": (0.0, "wait this long for a matched controller before starting; 0 = forever"),
     "process_config_path": ("", "YAML file of sim_node.process.ProcessConfig; empty = defaults"),
+    "backend": ("fast", "fast (the reduced model, milliseconds) | fem (CalculiX, minutes per stage; lockstep only)"),
+    "fem_config_path": ("", "backend fem: YAML of FE-only settings (mesh, solver); empty = the defaults"),
+    "fem_cache_dir": ("", "backend fem: FE result cache directory; empty = $MORL_FEM_CACHE or ~/.cache/morl_control/fem"),
 }
+BACKENDS = ("fast", "fem")
 ROS_BUILTIN_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
 PROCESS_PREFIX = "process"
 """Nested ``process:`` parameters (noise, friction, ...) override ProcessConfig fields."""
@@ -154,7 +160,13 @@ class PressNode(Node):
         self.process_config = ProcessConfig.from_dict(deep_merge(base.to_dict(), overrides))
         self.levels_kN = [float(level) for level in self.process_config.bhf_levels_kN]
         self.settings = PressSettings.from_parameters(values, self.levels_kN)
-        self.process = DeepDrawingProcess(self.process_config, seed=self.settings.seed)
+        self.backend = str(values["backend"])
+        if self.backend == "fem":
+            self.process = self._fem_process(values)
+        elif self.backend == "fast":
+            self.process = DeepDrawingProcess(self.process_config, seed=self.settings.seed)
+        else:
+            raise PressConfigError(f"parameter backend must be one of {BACKENDS}, got {self.backend!r}")
 
         self.observation_pub = self.create_publisher(Float64MultiArray, OBSERVATION.name, qos_for(OBSERVATION))
         self.result_pub = self.create_publisher(Float64MultiArray, EPISODE_RESULT.name, qos_for(EPISODE_RESULT))
@@ -169,6 +181,24 @@ class PressNode(Node):
         self.get_logger().info(
             f"press ready: mode={self.settings.mode} episodes={self.settings.episodes or 'until stopped'} "
             f"seed={self.settings.seed} levels={self.levels_kN} kN")
+
+    def _fem_process(self, values: Mapping[str, Any]):
+        """The CalculiX backend on this node's process config (geometry, schedule, rewards, noise)."""
+        from sim_node import fem
+
+        if self.settings.mode != "lockstep":
+            raise PressConfigError("backend fem runs in lockstep mode only: a stage takes minutes to solve, "
+                                   "no command deadline can be kept")
+        overrides = fem.FemConfig.read_overrides(values["fem_config_path"]) if values["fem_config_path"] else None
+        fem_config = fem.FemConfig.for_process(self.process_config, overrides)
+        if fem.ccx_executable(fem_config) is None:
+            raise PressConfigError(f"backend fem needs the CalculiX solver: '{fem_config.solver.executable}' is not "
+                                   "on PATH (Debian: apt install calculix-ccx)")
+        self.get_logger().info(f"FE backend: CalculiX {fem_config.mesh.blank_element_type} "
+                               f"{fem_config.mesh.radial_elements} x {fem_config.mesh.thickness_elements}, "
+                               f"config {fem_config.fingerprint()}; each new BHF prefix is one ccx run")
+        return fem.FemProcess(self.process_config, fem_config, seed=self.settings.seed,
+                              cache_dir=values["fem_cache_dir"] or None)
 
     def request_stop(self) -> None:
         """Finish at the next wait point (signal handlers call this)."""
@@ -266,6 +296,7 @@ class PressNode(Node):
 
         observation = self.process.reset(1)
         deadline_missed = False
+        failure_logged = False
         info: dict[str, Any] = {}
         reward = np.zeros((1, 2))
         for stage in range(N_STAGES):
@@ -274,7 +305,13 @@ class PressNode(Node):
                 return False
             deadline_missed |= missed
             observation, reward, done, info = self.process.step(np.array([action]))
+            if info.get("message") and not failure_logged:
+                failure_logged = True
+                self.get_logger().error(f"episode {episode} stage {stage}: {info['message']}; the episode is failed")
         self._publish_observation(episode, N_STAGES, observation[0])
+        # A failed FE solve has no measure: 0 stands in (the message field must be finite), failed = 1.
+        measured = {name: float(np.asarray(info[name]).reshape(-1)[0]) for name in ("rim_draw_in_mm", "min_thickness_mm")}
+        measured = {name: value if np.isfinite(value) else 0.0 for name, value in measured.items()}
         result = {
             "episode": episode,
             "reward_infeed": float(reward[0, 0]),
@@ -282,8 +319,8 @@ class PressNode(Node):
             "failed": int(bool(np.asarray(info["failed"]).reshape(-1)[0])),
             "deadline_missed": int(deadline_missed),
             "sim_friction": float(np.asarray(info["friction"]).reshape(-1)[0]),
-            "sim_rim_draw_in_mm": float(np.asarray(info["rim_draw_in_mm"]).reshape(-1)[0]),
-            "sim_min_thickness_mm": float(np.asarray(info["min_thickness_mm"]).reshape(-1)[0]),
+            "sim_rim_draw_in_mm": measured["rim_draw_in_mm"],
+            "sim_min_thickness_mm": measured["min_thickness_mm"],
         }
         self.result_pub.publish(to_msg(EPISODE_RESULT, result))
         self.episodes_done += 1

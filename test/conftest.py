@@ -162,3 +162,31 @@ def wait_for_publishers(node, subscription, count: int = 1, timeout: float = 20.
     if not node.spin_until(lambda: subscription.get_publisher_count() >= count, timeout):
         raise AssertionError(f"{subscription.topic_name}: {subscription.get_publisher_count()} matched "
                              f"publishers after {timeout} s, expected {count}")
+
+
+def seed_fem_cache(cache_dir: Path, run_id: str, dataset: Path = REPO_ROOT / "data" / "fe" / "cax8"):
+    """Fill an FE result cache with every prefix of one committed CalculiX run (real FE numbers, no
+    solve needed); returns (FemConfig of the dataset, the run's row)."""
+    import json
+
+    import numpy as np
+
+    from sim_node import fem
+    from sim_node import fem_validation as fv
+
+    config = fv.dataset_config(dataset)
+    row = next(r for r in fv.load_runs(dataset) if r["run_id"] == run_id)
+    actions = [int(row[f"action_{k}"]) for k in range(5)]
+    schedule = fem.actions_to_bhf(actions, config)
+    observations = np.array([[0.0, 0.0, 0.0, config.process.pre_stage_bhf_kN]]
+                            + [[row[f"punch_force_N_{k}"], row[f"blank_infeed_mm_{k}"], row[f"bh_offset_mm_{k}"],
+                                schedule[k - 1]] for k in range(1, 6)])
+    simulator = fem.FemSimulator(config, cache_dir=cache_dir)
+    for length in range(1, 6):
+        last = length == 5
+        result = fem.FemResult(schedule[:length], float(row["friction"]), observations[:length + 1],
+                               float(row["rim_draw_in_mm"]) if last else float("nan"),
+                               float(row["min_thickness_mm"]) if last else float("nan"), bool(row["failed"]) and last,
+                               complete=last)
+        simulator.store(result)
+    return config, dict(row, actions=actions)

@@ -417,3 +417,23 @@ def test_damaged_logs_are_read_as_far_as_they_are_intact(small_log, tmp_path_fac
         np.testing.assert_array_equal(record.reward, by_id[record.episode].reward)
     assert isinstance(contents.recovery.summary(), str)
     assert replay_main([str(damaged), "--no-figures"]) in (0, 1)
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"backend": "abaqus"}, "backend must be one of"),
+    ({"backend": "fem", "mode": "timed"}, "lockstep mode only"),
+    ({"backend": "fem", "fem_config_path": "/nonexistent/fem.yaml"}, "cannot read the FE config"),
+    ({"backend": "fem", "fem_config_path": str(Path(__file__).parent / "data" / "fem_bad_solver.yaml")},
+     "not on PATH"),
+    ({"backend": "fem", "process_config_path": str(Path(__file__).parents[1] / "config" / "process.yaml"),
+      "process.geometry.sheet_thickness_mm": 2.0, "fem_config_path": str(Path(__file__).parent / "data" /
+                                                                           "fem_thick_sheet.yaml")},
+     "contradicts the process config"),
+])
+def test_bad_press_backend_settings_name_the_problem(ros_context, overrides, match):
+    from rclpy.parameter import Parameter
+
+    from sim_node.node import PressNode
+
+    with pytest.raises(ValueError, match=match):  # main() turns these into exit status 2 with the message
+        PressNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])

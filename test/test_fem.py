@@ -543,3 +543,60 @@ def test_cli_reports_bad_input_and_exits_nonzero(tmp_path, capsys):
     bad.write_text("mesh:\n  radial_elements: -3\n")
     assert fv.main_dataset(["--out", str(tmp_path / "fe"), "--config", str(bad), "--limit", "0"]) == 1
     assert "mesh.radial_elements" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the press's backend: fem
+def test_fem_process_serves_committed_fe_runs_like_the_fast_model(tmp_path):
+    from conftest import seed_fem_cache
+    from sim_node.process import DeepDrawingProcess, ProcessConfig
+
+    config, row = seed_fem_cache(tmp_path / "cache", "const3_mu0.028")
+    quiet = ProcessConfig.from_dict({"noise": {"punch_force_fraction": 0, "blank_infeed_fraction": 0,
+                                               "bh_offset_fraction": 0}})
+    press = fem.FemProcess(quiet, config, seed=1, cache_dir=tmp_path / "cache")
+    fast = DeepDrawingProcess(quiet, seed=1)
+    assert press.reset(1, friction=0.028).tolist() == fast.reset(1, friction=0.028).tolist()
+    for stage in range(5):
+        obs, reward, done, info = press.step([row["actions"][stage]])
+        fast_obs, fast_reward, fast_done, fast_info = fast.step([row["actions"][stage]])
+        assert obs.shape == fast_obs.shape == (1, 4) and reward.shape == fast_reward.shape and done == fast_done
+        assert obs[0, 0] == pytest.approx(row[f"punch_force_N_{stage + 1}"]) and obs[0, 3] == 80.0
+        assert set(fast_info) <= set(info) | {"peak_punch_force_N"}
+    assert reward[0] == pytest.approx(fem.reward_vector(row["rim_draw_in_mm"], row["min_thickness_mm"], False))
+    assert info["rim_draw_in_mm"][0] == pytest.approx(row["rim_draw_in_mm"]) and not info["failed"][0]
+    assert press.simulator.solves == 0  # every prefix came from the cache
+    # With the configured noise the measurement differs from the FE value by about its sigma.
+    noisy = fem.FemProcess(ProcessConfig(), config, seed=2, cache_dir=tmp_path / "cache")
+    noisy.reset(friction=0.028)
+    obs, *_ = noisy.step([3])
+    assert 0 < abs(obs[0, 0] - row["punch_force_N_1"]) < 5 * ProcessConfig().noise_sigma[0]
+
+
+def test_fem_process_fails_an_episode_on_a_failed_solve_and_keeps_the_protocol(tmp_path):
+    from sim_node.process import ProcessConfig
+
+    exe = _fake_ccx(tmp_path, 'echo " *ERROR: too many cutbacks"\nexit 201\n')
+    config = fem.FemConfig.for_process(ProcessConfig(), {"solver": {"executable": exe, "nice": 0}})
+    press = fem.FemProcess(ProcessConfig(), config, seed=0, cache_dir=tmp_path / "cache")
+    first = press.reset()
+    assert 0.014 <= press.friction[0] <= 0.14
+    for stage in range(5):
+        obs, reward, done, info = press.step(np.array([6]))
+        assert info["failed"][0] and "too many cutbacks" in info["message"]
+        assert obs.tolist() == first.tolist() and reward.tolist() == [[0.0, 0.0]] and done == (stage == 4)
+    assert math.isnan(info["rim_draw_in_mm"][0]) and press.simulator.solves == 1  # no solve after the failure
+    with pytest.raises(RuntimeError, match="reset"):
+        press.step([0])
+    with pytest.raises(ValueError, match="one episode at a time"):
+        press.reset(2)
+    press.reset()
+    with pytest.raises(ValueError, match="0..6"):
+        press.step([7])
+    assert press.stage == 0
+
+
+def test_fem_process_refuses_an_fe_config_of_another_process():
+    from sim_node.process import ProcessConfig
+
+    with pytest.raises(fem.FemConfigError, match="sheet_thickness_mm"):
+        fem.FemProcess(ProcessConfig.from_dict({"geometry": {"sheet_thickness_mm": 2.0}}), fem.FemConfig())

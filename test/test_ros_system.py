@@ -3,6 +3,7 @@ import signal
 from pathlib import Path
 
 import numpy as np
+import pytest
 from std_msgs.msg import Float64MultiArray
 
 from conftest import python_module_command, wait_for_publishers, wait_for_subscribers
@@ -167,3 +168,55 @@ def test_restarted_agent_resumes_memory_and_episode_count(ros_node, spawn, tmp_p
     assert press.wait(10) == 0
     assert agent.stop() == 0
     assert sorted(r.episode for r in read_log(tmp_path / "second.mcap").episodes) == list(range(30, 35))
+
+
+def test_press_on_the_fe_backend_serves_real_fe_episodes_and_fails_unsolved_ones(ros_node, spawn, tmp_path):
+    """backend: fem over DDS: a committed CalculiX run comes back as the press's observations and
+    reward; a schedule whose solve fails (a stand-in ccx that errors) is a failed episode."""
+    import yaml
+
+    from conftest import seed_fem_cache
+    from morl_control.messages import BHF_COMMAND, OBSERVATION
+    from sim_node import fem
+
+    _, row = seed_fem_cache(tmp_path / "cache", "const3_mu0.028")
+    failing_ccx = tmp_path / "ccx_fails"
+    failing_ccx.write_text('#!/bin/sh\necho " *ERROR: too many cutbacks"\nexit 201\n')
+    failing_ccx.chmod(0o755)
+    overrides = yaml.safe_load((REPO / "data" / "fe" / "cax8" / "fem.yaml").read_text())
+    overrides["fem"]["solver"]["executable"] = str(failing_ccx)
+    (tmp_path / "fem.yaml").write_text(yaml.safe_dump(overrides))
+    observations, results = [], []
+    ros_node.create_subscription(Float64MultiArray, OBSERVATION.name,
+                                 lambda m: observations.append(from_msg(OBSERVATION, m)), qos_for(OBSERVATION))
+    ros_node.create_subscription(Float64MultiArray, EPISODE_RESULT.name,
+                                 lambda m: results.append(from_msg(EPISODE_RESULT, m)), qos_for(EPISODE_RESULT))
+    command_pub = ros_node.create_publisher(Float64MultiArray, BHF_COMMAND.name, qos_for(BHF_COMMAND))
+    press = spawn("press", press_command(
+        2, "backend:=fem", f"fem_config_path:={tmp_path / 'fem.yaml'}", f"fem_cache_dir:={tmp_path / 'cache'}",
+        "process.friction.step:=0.028", "process.friction.n_levels:=1",  # every episode at mu = 0.028
+        "process.noise.punch_force_fraction:=0.0", "process.noise.blank_infeed_fraction:=0.0",
+        "process.noise.bh_offset_fraction:=0.0"))
+    schedules = {0: row["actions"], 1: [6] * 5}  # episode 1: 140 kN is not cached, its solve fails
+    answered = set()
+
+    def answer() -> bool:
+        for obs in observations:
+            key = (obs["episode"], obs["stage"])
+            if obs["stage"] < 5 and key not in answered:
+                answered.add(key)
+                bhf = fem.FemConfig().process.bhf_levels_kN[schedules[obs["episode"]][obs["stage"]]]
+                command_pub.publish(to_msg(BHF_COMMAND, {"episode": obs["episode"], "stage": obs["stage"], "bhf_kN": bhf}))
+        return len(results) >= 2
+
+    assert ros_node.spin_until(answer, 60), press.output()
+    first = {o["stage"]: o for o in observations if o["episode"] == 0}
+    for stage in range(1, 6):
+        assert first[stage]["punch_force_N"] == pytest.approx(row[f"punch_force_N_{stage}"])
+        assert first[stage]["blank_infeed_mm"] == pytest.approx(row[f"blank_infeed_mm_{stage}"])
+    expected = fem.reward_vector(row["rim_draw_in_mm"], row["min_thickness_mm"], False)
+    assert [results[0]["reward_infeed"], results[0]["reward_thickness"]] == pytest.approx(expected)
+    assert results[0]["failed"] == 0 and results[0]["sim_rim_draw_in_mm"] == pytest.approx(row["rim_draw_in_mm"])
+    assert results[1]["failed"] == 1 and results[1]["reward_infeed"] == results[1]["reward_thickness"] == 0.0
+    assert "too many cutbacks" in press.output()
+    assert press.wait(20) == 0

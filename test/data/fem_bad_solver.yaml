@@ -1,0 +1,2 @@
+fem:
+  solver: {executable: ccx-not-installed-here}

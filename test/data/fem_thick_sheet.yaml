@@ -1,0 +1,2 @@
+fem:
+  geometry: {sheet_thickness_mm: 2.5}
