@@ -401,13 +401,22 @@ def mesh_convergence(rows: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
     return out
 
 
+# Weight of each quantity's residual group in the calibration: every group counts as much as one
+# value, whatever its length (15 stage values of an observable would otherwise drown the rewards),
+# times this factor. The rewards are what the learner sees, hence the larger share.
+CALIBRATION_WEIGHTS = {"punch_force_N": 1.0, "blank_infeed_mm": 1.0, "bh_offset_mm": 0.5, "rim_draw_in_mm": 1.0,
+                       "min_thickness_mm": 1.0, "reward_infeed": 2.0, "reward_thickness": 2.0}
+
+
 def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 200,
-              n_starts: int = 4) -> tuple[Any, dict[str, Any]]:
+              n_starts: int = 4, weights: dict[str, float] | None = None) -> tuple[Any, dict[str, Any]]:
     """Fit the fast model's `calibration` coefficients to the FE runs (bounded least squares).
 
     Residuals: relative errors of every observable at every stage, of rim draw-in and minimum
-    thickness, and reward-term errors in points / 10.
+    thickness, and reward-term errors in points / 10; each group scaled by its weight
+    (`CALIBRATION_WEIGHTS`) over the square root of its length.
     """
+    weights = {**CALIBRATION_WEIGHTS, **(weights or {})}
     from scipy.optimize import least_squares
 
     from sim_node.process import ProcessConfig
@@ -432,7 +441,8 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
             parts.append(((np.asarray(fast[name]) - ref) / np.maximum(np.abs(ref), RELATIVE_FLOOR[name])).ravel())
         for name in REWARD_TERMS:
             parts.append((np.asarray(fast[name]) - _array(good, name)) / 10.0)
-        return np.concatenate(parts)
+        names = OBSERVABLES + END_QUANTITIES + REWARD_TERMS
+        return np.concatenate([weights[n] * p / math.sqrt(p.size / len(good)) for n, p in zip(names, parts)])
 
     # Local fits from the shipped coefficients and from seeded random points: the best one wins.
     rng = np.random.default_rng(0)
@@ -448,7 +458,8 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
 
 def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_calibrate: bool = False,
              calibrated_path: str | Path | None = None, pareto_sample: int | None = None,
-             max_nfev: int = 200, n_starts: int = 4) -> dict[str, Any]:
+             max_nfev: int = 200, n_starts: int = 4,
+             fit_kinds: Sequence[str] = ("constant", "random")) -> dict[str, Any]:
     """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`."""
     rows = load_runs(data_dir)
     if not rows:
@@ -469,15 +480,23 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                               "mesh_convergence": mesh_convergence(rows)}
     configs = {"before": process_config}
     if do_calibrate and usable:
-        fitted, info = calibrate(usable, process_config, max_nfev=max_nfev, n_starts=n_starts)
+        fit_rows = [r for r in usable if r["kind"] in fit_kinds]
+        if not fit_rows:
+            raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} to calibrate on")
+        fitted, info = calibrate(fit_rows, process_config, max_nfev=max_nfev, n_starts=n_starts)
+        info["fit_kinds"] = list(fit_kinds)
         configs["after"] = fitted
         report["calibration"] = info
         if calibrated_path:
             import yaml
 
+            # On the default process only the fitted section is written; on a given base config all of it.
+            body = {"calibration": fitted.to_dict()["calibration"]} if process_config is None else fitted.to_dict()
             Path(calibrated_path).write_text(
-                "# Fast-model coefficients fitted to the CalculiX dataset data/fe (morl-fe-validate --calibrate).\n"
-                + yaml.safe_dump({"calibration": fitted.to_dict()["calibration"]}, sort_keys=False), encoding="utf-8")
+                f"# Fast-model coefficients fitted to the CalculiX dataset {data_dir} (FE config "
+                f"{fe_config.fingerprint()}) by morl-fe-validate --calibrate:\n# {info['runs_used']} runs of kinds "
+                f"{list(fit_kinds)}, cost {info['cost_before']:.4g} -> {info['cost_after']:.4g}. Report: {out}/validation.md\n"
+                + yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
     for label, config in configs.items():
         if not usable:
             break
@@ -491,6 +510,15 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                          "trends_agree": all(t["agrees"] for t in trends),
                          "mean_reward_error_points": float(np.mean([
                              np.mean(np.abs(np.asarray(fast[n]) - _array(usable, n))) for n in REWARD_TERMS]))}
+        held_out = [k for k, r in enumerate(usable) if r["kind"] not in fit_kinds]
+        if label == "after" and held_out:
+            # Runs the fit never saw (schedules that are not constant): the calibration's out-of-sample test.
+            sub = {name: np.asarray(v)[held_out] for name, v in fast.items()}
+            rows_out = [usable[k] for k in held_out]
+            report[label]["held_out"] = {
+                "runs": len(held_out), "errors": error_table(rows_out, sub),
+                "mean_reward_error_points": float(np.mean([
+                    np.mean(np.abs(sub[n] - _array(rows_out, n))) for n in REWARD_TERMS]))}
     labels = {"before": "fast model", "after": "fast model, calibrated"}
     report["pareto"] = plot_pareto(rows, out / f"pareto_mu{PARETO_FRICTION}.png",
                                    {labels[k]: v for k, v in configs.items()}, pareto_sample)
@@ -513,6 +541,15 @@ def _markdown(report: dict[str, Any]) -> str:
         lines += ["", f"Mean reward error: {part['mean_reward_error_points']:.2f} points; "
                       f"all trends agree: {part['trends_agree']}; failed parts: FE {fa['fe_failed']}, "
                       f"fast {fa['fast_failed']}, same verdict in {fa['agree']} runs", ""]
+        if part.get("held_out"):
+            ho = part["held_out"]
+            lines += [f"Held out of the fit ({ho['runs']} runs of other kinds): mean reward error "
+                      f"{ho['mean_reward_error_points']:.2f} points", "", "| quantity | mean abs | max abs | mean rel | max rel |",
+                      "| --- | --- | --- | --- | --- |"]
+            for name, e in ho["errors"].items():
+                lines.append(f"| {name} | {e['mean_abs']:.4g} | {e['max_abs']:.4g} | {e['mean_rel']:.1%} | "
+                             f"{e['max_rel']:.1%} |")
+            lines.append("")
         bad = [t for t in part["trends"] if not t["agrees"]]
         for t in bad:
             fixed = {k: v for k, v in t.items() if k in ("friction", "action")}
@@ -535,12 +572,16 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--calibrate", action="store_true", help="fit the fast model's calibration coefficients")
     parser.add_argument("--calibrated-out", default="config/process_calibrated.yaml",
                         help="where --calibrate writes the fitted config")
+    parser.add_argument("--fit-kinds", default="constant,random",
+                        help="run kinds the calibration fits (comma-separated); the others are its held-out test")
+    parser.add_argument("--starts", type=int, default=4, help="calibration: local fits from this many starts")
     args = parser.parse_args(argv)
     try:
         from sim_node.process import ProcessConfig
 
         config = ProcessConfig.from_yaml(args.process_config) if args.process_config else None
-        report = validate(args.data, args.out, config, args.calibrate, args.calibrated_out if args.calibrate else None)
+        report = validate(args.data, args.out, config, args.calibrate, args.calibrated_out if args.calibrate else None,
+                          n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k))
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-validate: {exc}", file=sys.stderr)
         return 1

@@ -498,9 +498,14 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
     for r in rows:  # an FE that pushes 10 % harder than the fast model
         for k in range(1, 6):
             r[f"punch_force_N_{k}"] *= 1.1
+    for r in rows[::5]:
+        r["kind"] = "random"  # stand-ins for the random schedules: held out of a constants-only fit
     _write_dataset(tmp_path / "fe", rows)
     report = fv.validate(tmp_path / "fe", tmp_path / "out", do_calibrate=True,
-                         calibrated_path=tmp_path / "calibrated.yaml", pareto_sample=50, max_nfev=12, n_starts=1)
+                         calibrated_path=tmp_path / "calibrated.yaml", pareto_sample=50, max_nfev=12, n_starts=1,
+                         fit_kinds=("constant",))
+    assert report["calibration"]["runs_used"] == len(rows) - len(rows[::5])
+    assert report["after"]["held_out"]["runs"] == len(rows[::5]) and "Held out" in (tmp_path / "out" / "validation.md").read_text()
     assert (tmp_path / "out" / "pareto_mu0.028.png").stat().st_size > 0
     assert "punch_force_N" in (tmp_path / "out" / "validation.md").read_text()
     before = report["before"]["errors"]["punch_force_N"]["mean_rel"]
