@@ -244,7 +244,7 @@ RELATIVE_FLOOR = {"punch_force_N": 1000.0, "blank_infeed_mm": 0.05, "bh_offset_m
 # Inside the ranges sim_node.process accepts (its _validate), wide enough to move every mechanism.
 CALIBRATION_BOUNDS = {
     "flange_resistance_factor": (0.5, 3.0), "bending_factor": (0.0, 4.0),
-    "bending_under_tension_factor": (0.1, 1.0), "contact_support_MPa": (0.0, 2000.0),
+    "bending_under_tension_factor": (0.1, 1.0), "contact_support_MPa": (0.0, 10000.0),
     "punch_arc_load_transfer_per_rad": (0.0, 1.5), "thickening_suppression_kN": (5.0, 500.0),
     "stroke_offset_mm": (0.0, 1.9), "depth_factor": (0.5, 1.0),
 }
@@ -409,8 +409,11 @@ CALIBRATION_WEIGHTS = {"punch_force_N": 1.0, "blank_infeed_mm": 1.0, "bh_offset_
 
 
 def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 200,
-              n_starts: int = 4, weights: dict[str, float] | None = None) -> tuple[Any, dict[str, Any]]:
-    """Fit the fast model's `calibration` coefficients to the FE runs (bounded least squares).
+              n_starts: int = 4, weights: dict[str, float] | None = None,
+              global_iterations: int = 40) -> tuple[Any, dict[str, Any]]:
+    """Fit the fast model's `calibration` coefficients to the FE runs: a global search (differential
+    evolution, `global_iterations` generations; 0 = none) and bounded least squares from its best point,
+    from the shipped coefficients and from seeded random points; the lowest cost wins.
 
     Residuals: relative errors of every observable at every stage, of rim draw-in and minimum
     thickness, and reward-term errors in points / 10; each group scaled by its weight
@@ -447,19 +450,31 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
     # Local fits from the shipped coefficients and from seeded random points: the best one wins.
     rng = np.random.default_rng(0)
     starts = [np.clip(start, lo, hi)] + [lo + (hi - lo) * rng.random(len(names)) for _ in range(n_starts - 1)]
+    global_nfev = 0
+    if global_iterations > 0:
+        # The fast model is knife-edged (a little more tension tears every part), so local fits from
+        # the shipped point stay in its basin: a population search finds the others.
+        from scipy.optimize import differential_evolution
+
+        search = differential_evolution(lambda x: float(np.sum(residuals(x) ** 2)), list(zip(lo, hi)), seed=0,
+                                        maxiter=global_iterations, popsize=10, init="sobol", polish=False,
+                                        x0=np.clip(start, lo, hi), tol=1e-8)
+        starts.insert(0, search.x)
+        global_nfev = int(search.nfev)
     fits = [least_squares(residuals, x0, bounds=(lo, hi), diff_step=0.05, max_nfev=max_nfev) for x0 in starts]
     fit = min(fits, key=lambda f: f.cost)
     fitted = config_for(fit.x)
     return fitted, {"coefficients": dict(zip(names, map(float, fit.x))), "start": dict(zip(names, map(float, start))),
                     "cost_before": float(0.5 * np.sum(residuals(start) ** 2)), "cost_after": float(fit.cost),
-                    "nfev": int(sum(f.nfev for f in fits)), "starts": n_starts,
+                    "nfev": int(sum(f.nfev for f in fits)) + global_nfev, "starts": n_starts,
+                    "global_iterations": global_iterations,
                     "costs_per_start": [float(f.cost) for f in fits], "runs_used": len(good)}
 
 
 def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_calibrate: bool = False,
              calibrated_path: str | Path | None = None, pareto_sample: int | None = None,
              max_nfev: int = 200, n_starts: int = 4,
-             fit_kinds: Sequence[str] = ("constant", "random")) -> dict[str, Any]:
+             fit_kinds: Sequence[str] = ("constant", "random"), global_iterations: int = 40) -> dict[str, Any]:
     """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`."""
     rows = load_runs(data_dir)
     if not rows:
@@ -483,7 +498,8 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
         fit_rows = [r for r in usable if r["kind"] in fit_kinds]
         if not fit_rows:
             raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} to calibrate on")
-        fitted, info = calibrate(fit_rows, process_config, max_nfev=max_nfev, n_starts=n_starts)
+        fitted, info = calibrate(fit_rows, process_config, max_nfev=max_nfev, n_starts=n_starts,
+                                 global_iterations=global_iterations)
         info["fit_kinds"] = list(fit_kinds)
         configs["after"] = fitted
         report["calibration"] = info
@@ -575,13 +591,16 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--fit-kinds", default="constant,random",
                         help="run kinds the calibration fits (comma-separated); the others are its held-out test")
     parser.add_argument("--starts", type=int, default=4, help="calibration: local fits from this many starts")
+    parser.add_argument("--global-iterations", type=int, default=40,
+                        help="calibration: generations of the global search before the local fits (0 = none)")
     args = parser.parse_args(argv)
     try:
         from sim_node.process import ProcessConfig
 
         config = ProcessConfig.from_yaml(args.process_config) if args.process_config else None
         report = validate(args.data, args.out, config, args.calibrate, args.calibrated_out if args.calibrate else None,
-                          n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k))
+                          n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k),
+                          global_iterations=args.global_iterations)
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-validate: {exc}", file=sys.stderr)
         return 1

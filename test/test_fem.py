@@ -503,7 +503,7 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
     _write_dataset(tmp_path / "fe", rows)
     report = fv.validate(tmp_path / "fe", tmp_path / "out", do_calibrate=True,
                          calibrated_path=tmp_path / "calibrated.yaml", pareto_sample=50, max_nfev=12, n_starts=1,
-                         fit_kinds=("constant",))
+                         fit_kinds=("constant",), global_iterations=2)
     assert report["calibration"]["runs_used"] == len(rows) - len(rows[::5])
     assert report["after"]["held_out"]["runs"] == len(rows[::5]) and "Held out" in (tmp_path / "out" / "validation.md").read_text()
     assert (tmp_path / "out" / "pareto_mu0.028.png").stat().st_size > 0
