@@ -474,8 +474,13 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
 def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_calibrate: bool = False,
              calibrated_path: str | Path | None = None, pareto_sample: int | None = None,
              max_nfev: int = 200, n_starts: int = 4,
-             fit_kinds: Sequence[str] = ("constant", "random"), global_iterations: int = 40) -> dict[str, Any]:
-    """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`."""
+             fit_kinds: Sequence[str] = ("constant", "random"), global_iterations: int = 40,
+             calibrated_config=None) -> dict[str, Any]:
+    """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`.
+
+    `calibrated_config` (a ProcessConfig fitted earlier on the runs of `fit_kinds`) is reported as the
+    calibrated model without refitting: runs added to the dataset since are then held out of its fit.
+    """
     rows = load_runs(data_dir)
     if not rows:
         raise fem.FemError(f"no FE runs in {Path(data_dir) / 'runs.jsonl'}: run morl-fe-dataset first")
@@ -494,6 +499,12 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                               "failed_runs": [{"run_id": r["run_id"], "message": r["message"]} for r in rows if r["failed"]],
                               "mesh_convergence": mesh_convergence(rows)}
     configs = {"before": process_config}
+    if calibrated_config is not None:
+        if do_calibrate:
+            raise ValueError("give either a calibrated config or do_calibrate, not both")
+        configs["after"] = calibrated_config
+        report["calibration"] = {"coefficients": calibrated_config.to_dict()["calibration"], "fit_kinds": list(fit_kinds),
+                                 "refitted": False}
     if do_calibrate and usable:
         fit_rows = [r for r in usable if r["kind"] in fit_kinds]
         if not fit_rows:
@@ -591,6 +602,8 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--fit-kinds", default="constant,random",
                         help="run kinds the calibration fits (comma-separated); the others are its held-out test")
     parser.add_argument("--starts", type=int, default=4, help="calibration: local fits from this many starts")
+    parser.add_argument("--calibrated", default=None,
+                        help="report this fitted process config (YAML) as the calibrated model instead of fitting")
     parser.add_argument("--global-iterations", type=int, default=40,
                         help="calibration: generations of the global search before the local fits (0 = none)")
     args = parser.parse_args(argv)
@@ -598,9 +611,10 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
         from sim_node.process import ProcessConfig
 
         config = ProcessConfig.from_yaml(args.process_config) if args.process_config else None
+        calibrated = ProcessConfig.from_yaml(args.calibrated) if args.calibrated else None
         report = validate(args.data, args.out, config, args.calibrate, args.calibrated_out if args.calibrate else None,
                           n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k),
-                          global_iterations=args.global_iterations)
+                          global_iterations=args.global_iterations, calibrated_config=calibrated)
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-validate: {exc}", file=sys.stderr)
         return 1

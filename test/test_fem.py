@@ -514,6 +514,12 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
     fitted = ProcessConfig.from_yaml(tmp_path / "calibrated.yaml")  # readable by the fast model
     assert fitted.calibration.flange_resistance_factor == pytest.approx(
         report["calibration"]["coefficients"]["flange_resistance_factor"])
+    # Reported later without refitting: the same errors for the calibrated model.
+    again = fv.validate(tmp_path / "fe", tmp_path / "out2", calibrated_config=fitted, pareto_sample=20,
+                        fit_kinds=("constant",))
+    for name, errors in report["after"]["errors"].items():
+        assert again["after"]["errors"][name] == pytest.approx(errors)
+    assert again["after"]["held_out"]["runs"] == report["after"]["held_out"]["runs"]
 
 
 def _write_dataset(path: Path, rows: list[dict], config: fem.FemConfig | None = None) -> None:
