@@ -132,6 +132,8 @@ class CalibrationConfig:
     stroke_offset_mm: punch travel taken up before the blank conforms to the tools (elastic/seating).
     depth_factor: cup depth gained per mm of punch travel beyond the offset (tool/press compliance and
       the blank not conforming fully to the tool profile).
+    holder_lift_factor: blank-holder offset per mm of rim thickening (the flange tilts under a light
+      holder, lifting it more than its mean thickening; 1 = the thickening alone). Observation only.
     """
 
     flange_resistance_factor: float = 1.1
@@ -142,6 +144,7 @@ class CalibrationConfig:
     thickening_suppression_kN: float = 50.0
     stroke_offset_mm: float = 0.0
     depth_factor: float = 0.89
+    holder_lift_factor: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -331,6 +334,7 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(0 <= c.stroke_offset_mm < s.stroke_mm[0], "calibration.stroke_offset_mm",
              "must be in [0, first stage end)")
     _require(0.5 <= c.depth_factor <= 1.0, "calibration.depth_factor", "must be in [0.5, 1]")
+    _require(0 < c.holder_lift_factor <= 10, "calibration.holder_lift_factor", "must be in (0, 10]")
     _require(0 < nu.substep_mm <= 5, "numerics.substep_mm", "must be in (0, 5]")
     _require(nu.punch_radius_elements >= 1, "numerics.punch_radius_elements", "must be >= 1")
     _require(nu.wall_elements >= 2, "numerics.wall_elements", "must be >= 2")
@@ -677,7 +681,8 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
 def _observe(model: _Model, st: _State, h: float) -> np.ndarray:
     """Noise-free observation rows (n, 4) at stroke h after a stage (torn episodes keep their last)."""
     force = st.tension_N * float(np.sin(model.beta(h)))
-    lift = _thickening(model, np.full_like(st.rim_radius, model.R0), st.rim_radius, st.bhf_kN) - model.s0
+    lift = (_thickening(model, np.full_like(st.rim_radius, model.R0), st.rim_radius, st.bhf_kN) - model.s0) \
+        * model.cfg.calibration.holder_lift_factor
     obs = np.stack([force, _mean_infeed(model, st, h), lift, st.bhf_kN.astype(float)], axis=1)
     st.last_observation = np.where(st.failed_before_stage[:, None], st.last_observation, obs)
     return st.last_observation.copy()
