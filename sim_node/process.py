@@ -134,6 +134,9 @@ class CalibrationConfig:
       the blank not conforming fully to the tool profile).
     holder_lift_factor: blank-holder offset per mm of rim thickening (the flange tilts under a light
       holder, lifting it more than its mean thickening; 1 = the thickening alone). Observation only.
+    flange_thickening_factor: free flange thickening relative to hoop compression's s0 (sqrt(rho/r) - 1)
+      (1 = pure hoop compression; above 1 the flange's apparent thickness includes tilting and bulging
+      under a light holder, which the volume bookkeeping turns into draw-in).
     """
 
     flange_resistance_factor: float = 1.1
@@ -145,6 +148,7 @@ class CalibrationConfig:
     stroke_offset_mm: float = 0.0
     depth_factor: float = 0.89
     holder_lift_factor: float = 1.0
+    flange_thickening_factor: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -335,6 +339,7 @@ def _validate(cfg: ProcessConfig) -> None:
              "must be in [0, first stage end)")
     _require(0.5 <= c.depth_factor <= 1.0, "calibration.depth_factor", "must be in [0.5, 1]")
     _require(0 < c.holder_lift_factor <= 10, "calibration.holder_lift_factor", "must be in (0, 10]")
+    _require(0 <= c.flange_thickening_factor <= 10, "calibration.flange_thickening_factor", "must be in [0, 10]")
     _require(0 < nu.substep_mm <= 5, "numerics.substep_mm", "must be in (0, 5]")
     _require(nu.punch_radius_elements >= 1, "numerics.punch_radius_elements", "must be >= 1")
     _require(nu.wall_elements >= 2, "numerics.wall_elements", "must be >= 2")
@@ -538,7 +543,7 @@ def _update_demand(model: _Model, st: _State, column: int | None = None) -> None
 
 def _thickening(model: _Model, origin: np.ndarray, radius: np.ndarray, bhf_kN: np.ndarray) -> np.ndarray:
     """Flange thickness of material from original radius `origin` now at `radius`, under the BHF."""
-    free = model.s0 * np.sqrt(origin / radius)
+    free = model.s0 * (1.0 + model.cfg.calibration.flange_thickening_factor * (np.sqrt(origin / radius) - 1.0))
     suppression = 1.0 / (1.0 + bhf_kN / model.cfg.calibration.thickening_suppression_kN)
     return model.s0 + (free - model.s0) * suppression
 
