@@ -886,6 +886,7 @@ class FemSimulator:
             except FemError as exc:
                 message = f"unreadable solver output: {exc}"
         if states is None:
+            self._store_completed_prefixes(outcome.dat_text, prefix, friction)
             failed = FemResult(prefix, float(friction), np.full((len(prefix) + 1, 4), np.nan), math.nan, math.nan,
                                True, message, outcome.wall_s, outcome.increments, len(prefix) == self.config.n_stages)
             self.store(failed)
@@ -898,6 +899,24 @@ class FemSimulator:
             self.store(result)
         assert result is not None
         return result
+
+    def _store_completed_prefixes(self, dat_text: str, prefix: list[float], friction: float) -> int:
+        """After a failed solve, cache the shorter prefixes whose stages did finish (their step ends
+        are in the .dat file before the failure); returns how many were stored."""
+        try:
+            blocks = parse_dat(dat_text)
+        except FemError:
+            return 0  # a damaged file salvages nothing
+        for steps in range(len(prefix), 1, -1):  # seating + (steps - 1) finished stages
+            try:
+                states = stage_states(blocks, steps)
+            except FemError:
+                continue
+            model = build_model(self.config)
+            for length in range(1, steps):
+                self.store(observables_from_states(states[:length + 1], prefix[:length], friction, self.config, model))
+            return steps - 1
+        return 0
 
     def simulate_actions(self, actions: Sequence[int], friction: float) -> FemResult:
         """Same as `simulate` with action indices 0..6 instead of forces."""

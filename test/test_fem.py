@@ -317,6 +317,18 @@ def test_solver_failure_is_a_failed_episode_with_the_solvers_message(tmp_path):
         episode.step(2)
 
 
+def test_stages_finished_before_a_crash_are_kept(tmp_path):
+    # ccx crashes in the second stage (as 2.20 once did: "stack smashing detected") after printing the
+    # seating and the first stage: the one-stage prefix is a real result, the two-stage one failed.
+    exe = _fake_ccx(tmp_path, f'cp {DATA} job.dat\necho " *** stack smashing detected ***: terminated"\nexit 134\n')
+    sim = fem.FemSimulator(_fake_config(exe), cache_dir=tmp_path / "cache")
+    result = sim.simulate([40.0, 60.0], 0.028)
+    assert result.failed and "stack smashing" in result.message
+    first = sim.cached([40.0], 0.028)
+    assert first is not None and not first.failed and first.observations[1, 0] == pytest.approx(32351, rel=1e-3)
+    assert sim.cached([40.0, 60.0], 0.028).failed  # the failure itself is remembered too
+
+
 def test_episode_refuses_bad_actions_without_losing_its_state(tmp_path):
     exe = _fake_ccx(tmp_path, f'cp {DATA} job.dat\necho " Job finished"\n')
     episode = fem.FemEpisode(fem.FemSimulator(_fake_config(exe), cache_dir=tmp_path / "cache"))
