@@ -198,15 +198,17 @@ def test_press_on_the_fe_backend_serves_real_fe_episodes_and_fails_unsolved_ones
         "process.noise.punch_force_fraction:=0.0", "process.noise.blank_infeed_fraction:=0.0",
         "process.noise.bh_offset_fraction:=0.0"))
     schedules = {0: row["actions"], 1: [6] * 5}  # episode 1: 140 kN is not cached, its solve fails
-    answered = set()
+    answered = 0
 
     def answer() -> bool:
-        for obs in observations:
-            key = (obs["episode"], obs["stage"])
-            if obs["stage"] < 5 and key not in answered:
-                answered.add(key)
+        # Every observation is answered, re-sent ones too: a command published before DDS matched the
+        # press's subscription is lost, and the press re-sends the observation until one arrives.
+        nonlocal answered
+        for obs in observations[answered:]:
+            if obs["stage"] < 5:
                 bhf = fem.FemConfig().process.bhf_levels_kN[schedules[obs["episode"]][obs["stage"]]]
                 command_pub.publish(to_msg(BHF_COMMAND, {"episode": obs["episode"], "stage": obs["stage"], "bhf_kN": bhf}))
+        answered = len(observations)
         return len(results) >= 2
 
     assert ros_node.spin_until(answer, 60), press.output()
