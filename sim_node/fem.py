@@ -550,6 +550,8 @@ class SolverOutcome:
     dat_text: str
     wall_s: float
     increments: int
+    # The run was stopped by the wall-clock limit: a fact about this machine's load, not about the model.
+    timed_out: bool = False
 
 
 def ccx_executable(config: FemConfig | None = None) -> str | None:
@@ -610,7 +612,7 @@ def run_ccx(deck: str, workdir: str | os.PathLike | None = None, config: FemConf
         except subprocess.TimeoutExpired as exc:
             log_text = (exc.stdout or b"").decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
             return SolverOutcome(False, f"ccx timed out after {config.solver.timeout_s:.0f} s", "",
-                                 time.monotonic() - start, log_text.count(" attempt 1"))
+                                 time.monotonic() - start, log_text.count(" attempt 1"), timed_out=True)
         wall = time.monotonic() - start
         dat_path = scratch / "job.dat"
         dat_text = dat_path.read_text(encoding="utf-8", errors="replace") if dat_path.exists() else ""
@@ -763,6 +765,7 @@ class FemResult:
     wall_s: float = 0.0
     increments: int = 0
     complete: bool = False  # True when the schedule covers every stage (rewards are defined)
+    transient: bool = False  # failed for a reason outside the model (time limit): not cached, retried
 
     def rewards(self, config: FemConfig | None = None) -> np.ndarray:
         """Terminal reward vector (infeed, thickness) on the 0..10 scale (`reward_vector`)."""
@@ -772,7 +775,8 @@ class FemResult:
         return {"bhf_schedule_kN": list(self.bhf_schedule_kN), "friction": self.friction,
                 "observations": np.asarray(self.observations).tolist(), "rim_draw_in_mm": self.rim_draw_in_mm,
                 "min_thickness_mm": self.min_thickness_mm, "failed": self.failed, "message": self.message,
-                "wall_s": self.wall_s, "increments": self.increments, "complete": self.complete}
+                "wall_s": self.wall_s, "increments": self.increments, "complete": self.complete,
+                "transient": self.transient}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "FemResult":
@@ -782,7 +786,7 @@ class FemResult:
                        rim_draw_in_mm=float(data["rim_draw_in_mm"]), min_thickness_mm=float(data["min_thickness_mm"]),
                        failed=bool(data["failed"]), message=str(data.get("message", "")),
                        wall_s=float(data.get("wall_s", 0.0)), increments=int(data.get("increments", 0)),
-                       complete=bool(data.get("complete", False)))
+                       complete=bool(data.get("complete", False)), transient=bool(data.get("transient", False)))
         except (KeyError, TypeError, ValueError) as exc:
             raise FemError(f"stored FE result is malformed: {exc!r}") from exc
 
@@ -888,8 +892,10 @@ class FemSimulator:
         if states is None:
             self._store_completed_prefixes(outcome.dat_text, prefix, friction)
             failed = FemResult(prefix, float(friction), np.full((len(prefix) + 1, 4), np.nan), math.nan, math.nan,
-                               True, message, outcome.wall_s, outcome.increments, len(prefix) == self.config.n_stages)
-            self.store(failed)
+                               True, message, outcome.wall_s, outcome.increments, len(prefix) == self.config.n_stages,
+                               transient=outcome.timed_out)
+            if not failed.transient:  # a run stopped by the time limit may well finish on a quieter machine
+                self.store(failed)
             return failed
         model = build_model(self.config)
         result = None

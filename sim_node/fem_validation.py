@@ -185,6 +185,9 @@ def produce_dataset(out: str | Path, limit: int | None = None, n_random: int = 3
     start = time.monotonic()
 
     def record(k: int, run: PlannedRun, result: fem.FemResult) -> None:
+        if result.transient:  # not a result of the model: left for the next resume
+            log(f"[{k + 1}/{len(todo)}] {run.run_id}: not recorded, {result.message}; a rerun retries it")
+            return
         row = _row(run, result, _run_config(base, run))
         with (out / "runs.jsonl").open("a", encoding="utf-8") as stream:
             stream.write(json.dumps(row) + "\n")

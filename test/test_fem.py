@@ -329,6 +329,21 @@ def test_stages_finished_before_a_crash_are_kept(tmp_path):
     assert sim.cached([40.0, 60.0], 0.028).failed  # the failure itself is remembered too
 
 
+def test_a_timed_out_solve_is_neither_cached_nor_recorded(tmp_path):
+    # A run stopped by the wall-clock limit (e.g. starved by other jobs) says nothing about the model.
+    exe = _fake_ccx(tmp_path, "sleep 5\n")
+    config = fem.FemConfig.from_dict({"solver": {"executable": exe, "nice": 0, "timeout_s": 0.5}, "mesh": CAX4_MESH,
+                                      "process": {"stroke_mm": [2.0, 7.0]}})
+    sim = fem.FemSimulator(config, cache_dir=tmp_path / "cache")
+    result = sim.simulate([40.0], 0.028)
+    assert result.failed and result.transient and "timed out" in result.message
+    assert sim.cached([40.0], 0.028) is None
+    full = fem.FemConfig.from_dict({"solver": {"executable": exe, "nice": 0, "timeout_s": 0.5}, "mesh": CAX4_MESH})
+    logged = []
+    rows = fv.produce_dataset(tmp_path / "fe", limit=1, cache_dir=tmp_path / "cache", config=full, log=logged.append)
+    assert rows == [] and fv.load_runs(tmp_path / "fe") == [] and "a rerun retries it" in logged[0]
+
+
 def test_episode_refuses_bad_actions_without_losing_its_state(tmp_path):
     exe = _fake_ccx(tmp_path, f'cp {DATA} job.dat\necho " Job finished"\n')
     episode = fem.FemEpisode(fem.FemSimulator(_fake_config(exe), cache_dir=tmp_path / "cache"))
