@@ -25,6 +25,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -550,8 +551,12 @@ class SolverOutcome:
     dat_text: str
     wall_s: float
     increments: int
-    # The run was stopped by the wall-clock limit: a fact about this machine's load, not about the model.
-    timed_out: bool = False
+    # Stopped from outside (wall-clock limit, SIGTERM/SIGKILL/SIGINT/SIGHUP): a fact about this machine
+    # and its operator, not about the model. A crash of ccx itself (SIGSEGV, SIGABRT) is not transient.
+    transient: bool = False
+
+
+_EXTERNAL_STOP_SIGNALS = {signal.SIGTERM, signal.SIGKILL, signal.SIGINT, signal.SIGHUP}
 
 
 def ccx_executable(config: FemConfig | None = None) -> str | None:
@@ -612,14 +617,17 @@ def run_ccx(deck: str, workdir: str | os.PathLike | None = None, config: FemConf
         except subprocess.TimeoutExpired as exc:
             log_text = (exc.stdout or b"").decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
             return SolverOutcome(False, f"ccx timed out after {config.solver.timeout_s:.0f} s", "",
-                                 time.monotonic() - start, log_text.count(" attempt 1"), timed_out=True)
+                                 time.monotonic() - start, log_text.count(" attempt 1"), transient=True)
         wall = time.monotonic() - start
         dat_path = scratch / "job.dat"
         dat_text = dat_path.read_text(encoding="utf-8", errors="replace") if dat_path.exists() else ""
         increments = len(re.findall(r"increment\s+\d+\s+attempt\s+1\b", log_text))
         finished = "Job finished" in log_text and code == 0
         message = "" if finished else solver_failure_message(log_text)
-        return SolverOutcome(finished, message, dat_text, wall, increments)
+        stopped = code < 0 and -code in _EXTERNAL_STOP_SIGNALS
+        if stopped:
+            message = f"ccx was stopped by {signal.Signals(-code).name} from outside"
+        return SolverOutcome(finished, message, dat_text, wall, increments, transient=stopped)
     finally:
         if not keep:
             shutil.rmtree(scratch, ignore_errors=True)
@@ -893,8 +901,8 @@ class FemSimulator:
             self._store_completed_prefixes(outcome.dat_text, prefix, friction)
             failed = FemResult(prefix, float(friction), np.full((len(prefix) + 1, 4), np.nan), math.nan, math.nan,
                                True, message, outcome.wall_s, outcome.increments, len(prefix) == self.config.n_stages,
-                               transient=outcome.timed_out)
-            if not failed.transient:  # a run stopped by the time limit may well finish on a quieter machine
+                               transient=outcome.transient)
+            if not failed.transient:  # a run stopped from outside may well finish when left alone
                 self.store(failed)
             return failed
         model = build_model(self.config)

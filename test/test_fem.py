@@ -343,6 +343,17 @@ def test_a_timed_out_solve_is_neither_cached_nor_recorded(tmp_path):
     rows = fv.produce_dataset(tmp_path / "fe", limit=1, cache_dir=tmp_path / "cache", config=full, log=logged.append)
     assert rows == [] and fv.load_runs(tmp_path / "fe") == [] and "a rerun retries it" in logged[0]
 
+    # Killed from outside (an operator's pkill, a shutdown): just as transient.
+    killed = _fake_ccx(tmp_path, "kill -TERM $$\n")
+    sim = fem.FemSimulator(_fake_config(killed), cache_dir=tmp_path / "cache2")
+    result = sim.simulate([40.0], 0.028)
+    assert result.transient and "SIGTERM" in result.message and sim.cached([40.0], 0.028) is None
+    # A crash of the solver itself is a result about this input: failed and remembered.
+    crash = _fake_ccx(tmp_path, "kill -SEGV $$\n")
+    sim = fem.FemSimulator(_fake_config(crash), cache_dir=tmp_path / "cache3")
+    result = sim.simulate([40.0], 0.028)
+    assert result.failed and not result.transient and sim.cached([40.0], 0.028) is not None
+
 
 def test_episode_refuses_bad_actions_without_losing_its_state(tmp_path):
     exe = _fake_ccx(tmp_path, f'cp {DATA} job.dat\necho " Job finished"\n')
