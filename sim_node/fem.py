@@ -253,6 +253,13 @@ class FemConfig:
             data[section] = {**data.get(section, {}), **values}
         return cls.from_dict(data)
 
+    def require_process(self, process_config: "reference_process.ProcessConfig", what: str = "the FE config") -> None:
+        """Raise FemConfigError listing the mismatches when this FE config is of another process."""
+        mismatches = self.reference_mismatches(process_config)
+        if mismatches:
+            raise FemConfigError(f"{what} describes another process than the fast model's config: "
+                                 + "; ".join(mismatches))
+
     def reference_mismatches(self, process_config: "reference_process.ProcessConfig") -> list[str]:
         """The shared settings (geometry, material, schedule, reward bounds) where this FE config and a
         fast-model config describe different processes, as 'section.key: fe vs process' lines."""
@@ -995,10 +1002,7 @@ class FemProcess:
                  cache_dir: str | os.PathLike | None = None, workdir: str | os.PathLike | None = None) -> None:
         self.config = process_config or reference_process.ProcessConfig()
         self.fem_config = fem_config or FemConfig.for_process(self.config)
-        mismatches = self.fem_config.reference_mismatches(self.config)
-        if mismatches:
-            raise FemConfigError("the FE config describes another process than the process config: "
-                                 + "; ".join(mismatches))
+        self.fem_config.require_process(self.config)
         self.simulator = FemSimulator(self.fem_config, cache_dir=cache_dir, workdir=workdir)
         friction_seed, noise_seed = np.random.SeedSequence(seed).spawn(2)
         self._friction_rng = np.random.default_rng(friction_seed)
@@ -1043,7 +1047,7 @@ class FemProcess:
         info: dict[str, Any] = {"friction": self.friction}
         if self._failure is None:
             row, reward, _, step_info = self._episode.step(int(action[0]))
-            if not (step_info["failed"] and not np.all(np.isfinite(row))):
+            if np.all(np.isfinite(row)):  # solved (a torn part is solved too); an unsolved stage is NaN
                 self._last_row = row
                 noisy = row + self._noise_rng.normal(size=row.shape) * self.config.noise_sigma
                 info.update(noise_free_observation=row[None, :], failed=np.array([bool(step_info["failed"])]),

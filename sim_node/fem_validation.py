@@ -491,10 +491,10 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
     from sim_node.process import ProcessConfig
 
     fe_config = dataset_config(data_dir)
-    mismatches = fe_config.reference_mismatches(process_config or ProcessConfig())
-    if mismatches:
-        raise fem.FemError(f"the fast-model config describes another process than the FE dataset {data_dir}: "
-                           + "; ".join(mismatches))
+    try:
+        fe_config.require_process(process_config or ProcessConfig(), what=f"the FE dataset {data_dir}")
+    except fem.FemConfigError as exc:  # the data, not a setting, is what does not fit
+        raise fem.FemError(str(exc)) from None
     rows = rescored(rows, fe_config)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
