@@ -137,6 +137,12 @@ class CalibrationConfig:
     flange_thickening_factor: free flange thickening relative to hoop compression's s0 (sqrt(rho/r) - 1)
       (1 = pure hoop compression; above 1 the flange's apparent thickness includes tilting and bulging
       under a light holder, which the volume bookkeeping turns into draw-in).
+    hinge_bending_factor: punch load of the two plastic hinges (punch and die edge) of the inclined free
+      span, 2 * 2 pi r_wall M_p / (horizontal span), M_p = (2/sqrt3) sigma_y s0^2 / 4, transmitted as
+      cos(beta): the bending load before a wall exists (0 = membrane load only). Observation only.
+    flange_tilt_mm: blank-holder lift of a flange tilted about the die edge under a light holder, at zero
+      BHF; it decays as exp(-BHF / flange_tilt_bhf_kN) (0 = no tilt). Observation only.
+    flange_tilt_bhf_kN: BHF over which the tilt lift decays by a factor e.
     """
 
     flange_resistance_factor: float = 1.1
@@ -149,6 +155,9 @@ class CalibrationConfig:
     depth_factor: float = 0.89
     holder_lift_factor: float = 1.0
     flange_thickening_factor: float = 1.0
+    hinge_bending_factor: float = 0.0
+    flange_tilt_mm: float = 0.0
+    flange_tilt_bhf_kN: float = 20.0
 
 
 @dataclass(frozen=True)
@@ -340,6 +349,9 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(0.5 <= c.depth_factor <= 1.0, "calibration.depth_factor", "must be in [0.5, 1]")
     _require(0 < c.holder_lift_factor <= 10, "calibration.holder_lift_factor", "must be in (0, 10]")
     _require(0 <= c.flange_thickening_factor <= 10, "calibration.flange_thickening_factor", "must be in [0, 10]")
+    _require(0 <= c.hinge_bending_factor <= 10, "calibration.hinge_bending_factor", "must be in [0, 10]")
+    _require(0 <= c.flange_tilt_mm <= 5, "calibration.flange_tilt_mm", "must be in [0, 5]")
+    _require(c.flange_tilt_bhf_kN > 0, "calibration.flange_tilt_bhf_kN", "must be > 0")
     _require(0 < nu.substep_mm <= 5, "numerics.substep_mm", "must be in (0, 5]")
     _require(nu.punch_radius_elements >= 1, "numerics.punch_radius_elements", "must be >= 1")
     _require(nu.wall_elements >= 2, "numerics.wall_elements", "must be >= 2")
@@ -416,6 +428,9 @@ class _Model:
         self.substeps = [max(1, int(math.ceil((b - a) / nu.substep_mm - 1e-9))) for a, b in zip(ends[:-1], ends[1:])]
         self.stage_h = [np.linspace(a, b, k + 1) for a, b, k in zip(ends[:-1], ends[1:], self.substeps)]
         self.wall_slot_width = cfg.stroke_mm[-1] / (n_w - 1)
+        # two plastic hinges of the free span: moment 2 * 2 pi r_w M_p over the horizontal lever dx
+        plastic_moment = _PLANE_STRAIN_FACTOR * m.yield_stress_MPa * s0 ** 2 / 4.0  # N mm per mm
+        self.hinge_load_N = c.hinge_bending_factor * 2.0 * 2 * math.pi * self.r_w * plastic_moment / self.dx
 
     def capacity_level(self, eps: np.ndarray) -> np.ndarray:
         """Normalised ring capacity G(eps) = exp(-(sqrt3/2) eps) sigma_eff(eps)."""
@@ -432,6 +447,17 @@ class _Model:
     def flow_stress(self, eps: np.ndarray) -> np.ndarray:
         m = self.cfg.material
         return m.yield_stress_MPa + m.hardening_MPa * np.power(np.maximum(eps, 0.0), m.hardening_exponent)
+
+    def punch_force(self, tension: np.ndarray, h: np.ndarray | float) -> np.ndarray:
+        """Punch load (N): the wall tension's vertical component plus the hinge bending load."""
+        b = self.beta(h)
+        return tension * np.sin(b) + self.hinge_load_N * np.cos(b)
+
+    def holder_lift(self, rim_radius: np.ndarray, bhf_kN: np.ndarray) -> np.ndarray:
+        """Blank-holder offset (mm): rim thickening plus the tilt of a lightly held flange."""
+        c = self.cfg.calibration
+        thickening = _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, bhf_kN) - self.s0
+        return thickening * c.holder_lift_factor + c.flange_tilt_mm * np.exp(-bhf_kN / c.flange_tilt_bhf_kN)
 
     def effective_depth(self, h: np.ndarray | float) -> np.ndarray:
         c = self.cfg.calibration
@@ -673,7 +699,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
             R_new = np.sqrt(r_e ** 2 + volume / (math.pi * t_mean))
         st.rim_radius = np.where(alive, R_new, R_o)
         st.flange_thickness = np.where(alive, t_mean, st.flange_thickness)
-        force = tension * np.sin(model.beta(h1))
+        force = model.punch_force(tension, h1)
         st.tension_N = np.where(alive, tension, st.tension_N)
         st.peak_force_N = np.where(alive, np.maximum(st.peak_force_N, force), st.peak_force_N)
         newly_failed = torn & alive
@@ -685,9 +711,8 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
 
 def _observe(model: _Model, st: _State, h: float) -> np.ndarray:
     """Noise-free observation rows (n, 4) at stroke h after a stage (torn episodes keep their last)."""
-    force = st.tension_N * float(np.sin(model.beta(h)))
-    lift = (_thickening(model, np.full_like(st.rim_radius, model.R0), st.rim_radius, st.bhf_kN) - model.s0) \
-        * model.cfg.calibration.holder_lift_factor
+    force = model.punch_force(st.tension_N, h)
+    lift = model.holder_lift(st.rim_radius, st.bhf_kN.astype(float))
     obs = np.stack([force, _mean_infeed(model, st, h), lift, st.bhf_kN.astype(float)], axis=1)
     st.last_observation = np.where(st.failed_before_stage[:, None], st.last_observation, obs)
     return st.last_observation.copy()

@@ -244,6 +244,26 @@ def test_observations_stay_in_their_configured_ranges(random_runs: dict) -> None
         assert obs[..., j].max() <= ranges[j, 1] + 0.15 * span, name
 
 
+def test_observation_only_terms_change_observations_but_not_the_part() -> None:
+    """The hinge load and the flange tilt move the punch force and the holder offset a sensor reads,
+    never the drawn part: draw-in, thickness and rewards stay those of the membrane model."""
+    plain = simulate_schedules(CONSTANT, 0.028)
+    hinge = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict({"calibration": {"hinge_bending_factor": 1.0}}))
+    tilt = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict(
+        {"calibration": {"flange_tilt_mm": 0.2, "flange_tilt_bhf_kN": 10.0}}))
+    for other in (hinge, tilt):
+        for key in ("rewards", "rim_draw_in_mm", "min_thickness_mm", "failed"):
+            np.testing.assert_array_equal(other[key], plain[key])
+    extra_force = hinge["observations"][:, 1:, 0] - plain["observations"][:, 1:, 0]
+    # two plastic hinges of the 2.5 mm sheet over the 14.5 mm span: about 13.6 kN while the span is flat
+    assert 12e3 < extra_force[:, 0].min() <= extra_force[:, 0].max() < 14e3
+    assert np.all(np.diff(extra_force, axis=1) <= 1e-6)  # fades as the wall turns vertical
+    assert np.all(extra_force[:, -1] < 1e3)
+    extra_lift = tilt["observations"][:, 1:, 2] - plain["observations"][:, 1:, 2]
+    np.testing.assert_allclose(extra_lift[:, -1], 0.2 * np.exp(-ProcessConfig().bhf_levels_kN / 10.0), rtol=1e-9)
+    assert np.all(np.diff(extra_lift[:, -1]) < 0)  # a firmer holder keeps the flange flat
+
+
 def test_blocked_integration_of_large_batches_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:
     import sim_node.process as process
 
