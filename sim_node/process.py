@@ -143,6 +143,13 @@ class CalibrationConfig:
     flange_tilt_mm: blank-holder lift of a flange tilted about the die edge under a light holder, at zero
       BHF; it decays as exp(-BHF / flange_tilt_bhf_kN) (0 = no tilt). Observation only.
     flange_tilt_bhf_kN: BHF over which the tilt lift decays by a factor e.
+    die_bending_onset_deg: free-span angle beta up to which the bending term grows linearly from zero
+      (the sheet conforms to the die radius gradually; 0 = Siebel's full term from the first mm).
+    holder_lift_suppression_exponent: p in the rim lift's suppression 1 / (1 + BHF / F_l)^p (1 = the
+      flange's hyperbolic form; large p with F_l = p F_e tends to exp(-BHF / F_e)). Observation only.
+    holder_lift_suppression_kN: F_l, BHF at which the rim thickening that lifts the holder is halved (the
+      holder bears on the thickest ring, the rim, so its pressure flattens the rim more than the flange's
+      mean thickness, whose suppression is thickening_suppression_kN). Observation only.
     """
 
     flange_resistance_factor: float = 1.1
@@ -158,6 +165,9 @@ class CalibrationConfig:
     hinge_bending_factor: float = 0.0
     flange_tilt_mm: float = 0.0
     flange_tilt_bhf_kN: float = 20.0
+    holder_lift_suppression_kN: float = 50.0
+    holder_lift_suppression_exponent: float = 1.0
+    die_bending_onset_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -352,6 +362,10 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(0 <= c.hinge_bending_factor <= 10, "calibration.hinge_bending_factor", "must be in [0, 10]")
     _require(0 <= c.flange_tilt_mm <= 5, "calibration.flange_tilt_mm", "must be in [0, 5]")
     _require(c.flange_tilt_bhf_kN > 0, "calibration.flange_tilt_bhf_kN", "must be > 0")
+    _require(c.holder_lift_suppression_kN > 0, "calibration.holder_lift_suppression_kN", "must be > 0")
+    _require(0 < c.holder_lift_suppression_exponent <= 100, "calibration.holder_lift_suppression_exponent",
+             "must be in (0, 100]")
+    _require(0 <= c.die_bending_onset_deg <= 90, "calibration.die_bending_onset_deg", "must be in [0, 90]")
     _require(0 < nu.substep_mm <= 5, "numerics.substep_mm", "must be in (0, 5]")
     _require(nu.punch_radius_elements >= 1, "numerics.punch_radius_elements", "must be >= 1")
     _require(nu.wall_elements >= 2, "numerics.wall_elements", "must be >= 2")
@@ -428,6 +442,10 @@ class _Model:
         self.substeps = [max(1, int(math.ceil((b - a) / nu.substep_mm - 1e-9))) for a, b in zip(ends[:-1], ends[1:])]
         self.stage_h = [np.linspace(a, b, k + 1) for a, b, k in zip(ends[:-1], ends[1:], self.substeps)]
         self.wall_slot_width = cfg.stroke_mm[-1] / (n_w - 1)
+        # share of Siebel's bending term in force on each sub-step (mid-step span angle)
+        onset = math.radians(c.die_bending_onset_deg)
+        self.bending_onset = [np.ones(len(h) - 1) if onset == 0 else
+                              np.minimum(1.0, self.beta(0.5 * (h[1:] + h[:-1])) / onset) for h in self.stage_h]
         # two plastic hinges of the free span: moment 2 * 2 pi r_w M_p over the horizontal lever dx
         plastic_moment = _PLANE_STRAIN_FACTOR * m.yield_stress_MPa * s0 ** 2 / 4.0  # N mm per mm
         self.hinge_load_N = c.hinge_bending_factor * 2.0 * 2 * math.pi * self.r_w * plastic_moment / self.dx
@@ -456,8 +474,9 @@ class _Model:
     def holder_lift(self, rim_radius: np.ndarray, bhf_kN: np.ndarray) -> np.ndarray:
         """Blank-holder offset (mm): rim thickening plus the tilt of a lightly held flange."""
         c = self.cfg.calibration
-        thickening = _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, bhf_kN) - self.s0
-        return thickening * c.holder_lift_factor + c.flange_tilt_mm * np.exp(-bhf_kN / c.flange_tilt_bhf_kN)
+        free = _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, np.zeros_like(bhf_kN)) - self.s0
+        rim = free / (1.0 + bhf_kN / c.holder_lift_suppression_kN) ** c.holder_lift_suppression_exponent
+        return rim * c.holder_lift_factor + c.flange_tilt_mm * np.exp(-bhf_kN / c.flange_tilt_bhf_kN)
 
     def effective_depth(self, h: np.ndarray | float) -> np.ndarray:
         c = self.cfg.calibration
@@ -630,7 +649,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         flange_force = 2 * math.pi * r_e * s0 * c.flange_resistance_factor * sigma_fm * ln_ratio \
             + 2 * mu * bhf * 1e3
         bend_force = c.bending_factor * 2 * math.pi * model.r_w * s0 * model.flow_stress(eps_entry) \
-            * s0 / (2 * cfg.geometry.die_edge_radius_mm)
+            * s0 / (2 * cfg.geometry.die_edge_radius_mm) * model.bending_onset[stage][j]
         draw_tension = flange_force * np.exp(mu * math.pi / 2) + bend_force
         # --- wall stretching at the full drawing tension vs the geometric surface growth
         d_area_geo = float(model.profile_area(h1) - model.profile_area(h0))
@@ -725,19 +744,32 @@ _GAUSS_X, _GAUSS_W = 0.5 * (_GAUSS_X + 1.0), 0.5 * _GAUSS_W  # on [0, 1]
 
 def _mean_infeed(model: _Model, st: _State, h: float) -> np.ndarray:
     """Mean radial inward displacement over the blank's nodes (uniform in original radius)."""
-    R0, r_e = model.R0, model.r_e
+    R0, r_e, s0 = model.R0, model.r_e, model.s0
     rho_e = st.entry_origin
     # flange: material from rho now at r, r^2 = r_e^2 + (rho^2 - rho_e^2) s0 / t_mean (Gauss-Legendre)
     rho_f = rho_e[:, None] + (R0 - rho_e)[:, None] * _GAUSS_X[None, :]
-    r_f = np.sqrt(r_e ** 2 + (rho_f ** 2 - rho_e[:, None] ** 2) * (model.s0 / st.flange_thickness)[:, None])
+    r_f = np.sqrt(r_e ** 2 + (rho_f ** 2 - rho_e[:, None] ** 2) * (s0 / st.flange_thickness)[:, None])
     flange = ((rho_f - r_f) @ _GAUSS_W) * (R0 - rho_e)
-    # drawn material spread uniformly over the current profile area: the material at rho = x rho_e
-    # sits where the cumulative profile area is x^2 A, the same radius r(x) for every episode
+    # drawn material: the punch face does not stretch and each ring keeps its own stretch, so a material
+    # point's place on the profile follows from cumulative areas, original (volume / s0) -> current;
+    # the radial displacement is integrated over original radius with Gauss points in every ring
     a_prof, r_prof = model.profile_table(h)
-    x = (np.arange(64) + 0.5) / 64
-    mean_r = float(np.interp(x ** 2 * a_prof[-1], a_prof, r_prof).mean())
-    drawn = rho_e * (0.5 * rho_e - mean_r)
+    face = math.pi * model.r_flat ** 2
+    a_orig = face + np.cumsum(st.ring_volume / s0, axis=1)
+    a_now = face + np.cumsum(st.ring_weight * st.ring_E, axis=1)
+    a_orig0 = np.concatenate([np.full_like(a_orig[:, :1], face), a_orig[:, :-1]], axis=1)
+    a_now0 = np.concatenate([np.full_like(a_now[:, :1], face), a_now[:, :-1]], axis=1)
+    rho0, rho1 = np.sqrt(a_orig0 / math.pi), np.sqrt(a_orig / math.pi)
+    rho = rho0[..., None] + (rho1 - rho0)[..., None] * _RING_GAUSS_X  # (n, M, points)
+    frac = np.where((a_orig > a_orig0)[..., None],
+                    (math.pi * rho ** 2 - a_orig0[..., None]) / np.maximum(a_orig - a_orig0, 1e-300)[..., None], 0.0)
+    r = np.interp(a_now0[..., None] + frac * (a_now - a_now0)[..., None], a_prof, r_prof)
+    drawn = np.einsum("nmk,k,nm->n", rho - r, _RING_GAUSS_W, rho1 - rho0)  # the face does not move
     return (flange + drawn) / R0
+
+
+_RING_GAUSS_X, _RING_GAUSS_W = np.polynomial.legendre.leggauss(3)
+_RING_GAUSS_X, _RING_GAUSS_W = 0.5 * (_RING_GAUSS_X + 1.0), 0.5 * _RING_GAUSS_W  # on [0, 1]
 
 
 def _thinnest(st: _State) -> np.ndarray:

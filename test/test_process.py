@@ -251,7 +251,9 @@ def test_observation_only_terms_change_observations_but_not_the_part() -> None:
     hinge = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict({"calibration": {"hinge_bending_factor": 1.0}}))
     tilt = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict(
         {"calibration": {"flange_tilt_mm": 0.2, "flange_tilt_bhf_kN": 10.0}}))
-    for other in (hinge, tilt):
+    rim = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict(
+        {"calibration": {"holder_lift_suppression_kN": 500.0, "holder_lift_suppression_exponent": 10.0}}))
+    for other in (hinge, tilt, rim):
         for key in ("rewards", "rim_draw_in_mm", "min_thickness_mm", "failed"):
             np.testing.assert_array_equal(other[key], plain[key])
     extra_force = hinge["observations"][:, 1:, 0] - plain["observations"][:, 1:, 0]
@@ -262,6 +264,22 @@ def test_observation_only_terms_change_observations_but_not_the_part() -> None:
     extra_lift = tilt["observations"][:, 1:, 2] - plain["observations"][:, 1:, 2]
     np.testing.assert_allclose(extra_lift[:, -1], 0.2 * np.exp(-ProcessConfig().bhf_levels_kN / 10.0), rtol=1e-9)
     assert np.all(np.diff(extra_lift[:, -1]) < 0)  # a firmer holder keeps the flange flat
+    # (1 + F/500)^-10 ~ exp(-F/50) suppresses the rim lift more at 140 kN than the flange's 1 / (1 + F/50)
+    lift_ratio = rim["observations"][:, -1, 2] / plain["observations"][:, -1, 2]
+    bhf = ProcessConfig().bhf_levels_kN
+    np.testing.assert_allclose(lift_ratio, (1 + bhf / 50) / (1 + bhf / 500) ** 10, rtol=1e-9)
+    assert lift_ratio[-1] < lift_ratio[0]
+
+
+def test_gradual_die_bending_lets_the_flange_move_in_the_first_stage() -> None:
+    """With Siebel's bending term from the first mm the wall alone stretches at 2 mm (the mean infeed is
+    negative: material moves out along the stretched profile); a gradual onset draws the flange in."""
+    plain = simulate_schedules(CONSTANT, 0.028)
+    onset = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict({"calibration": {"die_bending_onset_deg": 30.0}}))
+    assert np.all(plain["observations"][:, 1, 1] < 0) and np.all(onset["observations"][:, 1, 1] > 0)
+    assert np.all(onset["observations"][:, 1, 0] < plain["observations"][:, 1, 0])  # less tension at 2 mm
+    # the flange starts earlier, the stroke's end barely moves (its bending is in full force by then)
+    np.testing.assert_allclose(onset["rim_draw_in_mm"], plain["rim_draw_in_mm"], atol=0.01)
 
 
 def test_blocked_integration_of_large_batches_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:
