@@ -141,8 +141,14 @@ class CalibrationConfig:
       span, 2 * 2 pi r_wall M_p / (horizontal span), M_p = (2/sqrt3) sigma_y s0^2 / 4, transmitted as
       cos(beta): the bending load before a wall exists (0 = membrane load only). Observation only.
     flange_tilt_mm: blank-holder lift of a flange tilted about the die edge under a light holder, at zero
-      BHF; it decays as exp(-BHF / flange_tilt_bhf_kN) (0 = no tilt). Observation only.
-    flange_tilt_bhf_kN: BHF over which the tilt lift decays by a factor e.
+      BHF (0 = no tilt). The tilt forms while the flange is first bent over the die edge, at the rate
+      flange_tilt_mm exp(-BHF / flange_tilt_bhf_kN) exp(-h / flange_tilt_stroke_mm) / flange_tilt_stroke_mm
+      per mm of stroke h, and a firmer holder flattens it to flange_tilt_mm exp(-BHF / flange_tilt_bhf_kN).
+      Observation only.
+    flange_tilt_bhf_kN: BHF over which the tilt decays by a factor e.
+    flange_tilt_stroke_mm: stroke over which the forming of the tilt decays by a factor e.
+    holder_seating_mm: elastic seating of the holder at 100 kN (penalty contact and sheet compression:
+      the holder sinks below the sheet's free surface in proportion to the BHF). Observation only.
     die_bending_onset_deg: free-span angle beta up to which the bending term grows linearly from zero
       (the sheet conforms to the die radius gradually; 0 = Siebel's full term from the first mm).
     holder_lift_suppression_exponent: p in the rim lift's suppression 1 / (1 + BHF / F_l)^p (1 = the
@@ -165,6 +171,8 @@ class CalibrationConfig:
     hinge_bending_factor: float = 0.0
     flange_tilt_mm: float = 0.0
     flange_tilt_bhf_kN: float = 20.0
+    flange_tilt_stroke_mm: float = 2.0
+    holder_seating_mm: float = 0.0
     holder_lift_suppression_kN: float = 50.0
     holder_lift_suppression_exponent: float = 1.0
     die_bending_onset_deg: float = 0.0
@@ -362,6 +370,8 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(0 <= c.hinge_bending_factor <= 10, "calibration.hinge_bending_factor", "must be in [0, 10]")
     _require(0 <= c.flange_tilt_mm <= 5, "calibration.flange_tilt_mm", "must be in [0, 5]")
     _require(c.flange_tilt_bhf_kN > 0, "calibration.flange_tilt_bhf_kN", "must be > 0")
+    _require(c.flange_tilt_stroke_mm > 0, "calibration.flange_tilt_stroke_mm", "must be > 0")
+    _require(0 <= c.holder_seating_mm <= 1, "calibration.holder_seating_mm", "must be in [0, 1]")
     _require(c.holder_lift_suppression_kN > 0, "calibration.holder_lift_suppression_kN", "must be > 0")
     _require(0 < c.holder_lift_suppression_exponent <= 100, "calibration.holder_lift_suppression_exponent",
              "must be in (0, 100]")
@@ -471,12 +481,21 @@ class _Model:
         b = self.beta(h)
         return tension * np.sin(b) + self.hinge_load_N * np.cos(b)
 
-    def holder_lift(self, rim_radius: np.ndarray, bhf_kN: np.ndarray) -> np.ndarray:
-        """Blank-holder offset (mm): rim thickening plus the tilt of a lightly held flange."""
+    def holder_lift(self, rim_radius: np.ndarray, bhf_kN: np.ndarray, tilt_mm: np.ndarray) -> np.ndarray:
+        """Blank-holder offset (mm): rim thickening plus the flange's tilt, less the holder's seating."""
         c = self.cfg.calibration
         free = _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, np.zeros_like(bhf_kN)) - self.s0
         rim = free / (1.0 + bhf_kN / c.holder_lift_suppression_kN) ** c.holder_lift_suppression_exponent
-        return rim * c.holder_lift_factor + c.flange_tilt_mm * np.exp(-bhf_kN / c.flange_tilt_bhf_kN)
+        return rim * c.holder_lift_factor + tilt_mm - c.holder_seating_mm * bhf_kN / 100.0
+
+    def grown_tilt(self, tilt_mm: np.ndarray, bhf_kN: np.ndarray, h0: float, h1: float) -> np.ndarray:
+        """Flange tilt after the stroke h0 -> h1 under the BHF: formed early, flattened by a firm holder."""
+        c = self.cfg.calibration
+        if c.flange_tilt_mm == 0:
+            return tilt_mm
+        cap = c.flange_tilt_mm * np.exp(-bhf_kN / c.flange_tilt_bhf_kN)
+        lam = c.flange_tilt_stroke_mm
+        return np.minimum(tilt_mm + cap * (math.exp(-h0 / lam) - math.exp(-h1 / lam)), cap)
 
     def effective_depth(self, h: np.ndarray | float) -> np.ndarray:
         c = self.cfg.calibration
@@ -545,6 +564,7 @@ class _State:
     bhf_kN: np.ndarray  # (n,) BHF in force now
     tension_N: np.ndarray  # (n,) wall tension now
     peak_force_N: np.ndarray  # (n,)
+    flange_tilt_mm: np.ndarray  # (n,) tilt lift of the flange (observation only)
     last_observation: np.ndarray  # (n, 4) noise-free observation; frozen once an episode has failed
 
     def take(self, idx: np.ndarray) -> "_State":
@@ -570,6 +590,7 @@ def _initial_state(model: _Model, friction: np.ndarray) -> _State:
         bhf_kN=np.full(n, model.cfg.schedule.prestage_bhf_kN),
         tension_N=np.zeros(n),
         peak_force_N=np.zeros(n),
+        flange_tilt_mm=np.zeros(n),
         last_observation=_pre_observation(model.cfg, n),
     )
     _update_demand(model, st)
@@ -717,6 +738,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
             t_mean = _thickening(model, 0.5 * (R0 + st.entry_origin), 0.5 * (R_new + r_e), bhf_end)
             R_new = np.sqrt(r_e ** 2 + volume / (math.pi * t_mean))
         st.rim_radius = np.where(alive, R_new, R_o)
+        st.flange_tilt_mm = np.where(alive, model.grown_tilt(st.flange_tilt_mm, bhf, h0, h1), st.flange_tilt_mm)
         st.flange_thickness = np.where(alive, t_mean, st.flange_thickness)
         force = model.punch_force(tension, h1)
         st.tension_N = np.where(alive, tension, st.tension_N)
@@ -731,7 +753,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
 def _observe(model: _Model, st: _State, h: float) -> np.ndarray:
     """Noise-free observation rows (n, 4) at stroke h after a stage (torn episodes keep their last)."""
     force = model.punch_force(st.tension_N, h)
-    lift = model.holder_lift(st.rim_radius, st.bhf_kN.astype(float))
+    lift = model.holder_lift(st.rim_radius, st.bhf_kN.astype(float), st.flange_tilt_mm)
     obs = np.stack([force, _mean_infeed(model, st, h), lift, st.bhf_kN.astype(float)], axis=1)
     st.last_observation = np.where(st.failed_before_stage[:, None], st.last_observation, obs)
     return st.last_observation.copy()

@@ -271,6 +271,23 @@ def test_observation_only_terms_change_observations_but_not_the_part() -> None:
     assert lift_ratio[-1] < lift_ratio[0]
 
 
+def test_flange_tilt_forms_early_under_a_light_holder_and_a_firm_one_flattens_it() -> None:
+    cfg = ProcessConfig.from_dict({"calibration": {"flange_tilt_mm": 0.5, "flange_tilt_bhf_kN": 10.0,
+                                                   "flange_tilt_stroke_mm": 2.0}})
+    schedules = np.array([[0, 0, 0, 0, 0], [6, 0, 0, 0, 0], [0, 6, 6, 6, 6]])
+    tilted = simulate_schedules(schedules, 0.028, cfg)["observations"][:, 1:, 2]
+    plain = simulate_schedules(schedules, 0.028)["observations"][:, 1:, 2]
+    tilt = tilted - plain
+    cap_20kN, cap_prestage = 0.5 * math.exp(-2.0), 0.5 * math.exp(-1.0)  # the BHF ramps up from 10 kN in stage 1
+    assert 0.5 * cap_20kN < tilt[0, 0] < cap_prestage  # most of it forms in the first 2 mm
+    assert tilt[1, 1] < 0.5 * tilt[0, 1]  # held flat while it would form: little tilt later
+    assert tilt[2, 0] > 0.05 and tilt[2, 2] <= 0.5 * math.exp(-14.0) + 1e-12  # a firm holder flattens a formed tilt
+    seated = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict({"calibration": {"holder_seating_mm": 0.002}}))
+    np.testing.assert_allclose(seated["observations"][:, 1:, 2] - simulate_schedules(CONSTANT, 0.028)["observations"][:, 1:, 2],
+                               np.broadcast_to(-0.002 * ProcessConfig().bhf_levels_kN[:, None] / 100, (N_ACTIONS, N_STAGES)),
+                               atol=1e-12)
+
+
 def test_gradual_die_bending_lets_the_flange_move_in_the_first_stage() -> None:
     """With Siebel's bending term from the first mm the wall alone stretches at 2 mm (the mean infeed is
     negative: material moves out along the stretched profile); a gradual onset draws the flange in."""
