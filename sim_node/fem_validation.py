@@ -417,10 +417,13 @@ CALIBRATION_WEIGHTS = {"punch_force_N": 1.0, "blank_infeed_mm": 1.0, "bh_offset_
 
 def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 200,
               n_starts: int = 4, weights: dict[str, float] | None = None,
-              global_iterations: int = 40) -> tuple[Any, dict[str, Any]]:
+              global_iterations: int = 40, start_config=None) -> tuple[Any, dict[str, Any]]:
     """Fit the fast model's `calibration` coefficients to the FE runs: a global search (differential
     evolution, `global_iterations` generations; 0 = none) and bounded least squares from its best point,
     from the shipped coefficients and from seeded random points; the lowest cost wins.
+
+    `start_config` (a ProcessConfig, e.g. the last calibration) gives the first start and a member of
+    the search's population; by default the coefficients of `base_config` do.
 
     Residuals: relative errors of every observable at every stage, of rim draw-in and minimum
     thickness, and reward-term errors in points / 10; each group scaled by its weight
@@ -433,7 +436,7 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
 
     base = base_config or ProcessConfig()
     names = list(CALIBRATION_BOUNDS)
-    start = np.array([float(getattr(base.calibration, n)) for n in names])
+    start = np.array([float(getattr((start_config or base).calibration, n)) for n in names])
     lo = np.array([CALIBRATION_BOUNDS[n][0] for n in names])
     hi = np.array([CALIBRATION_BOUNDS[n][1] for n in names])
     good = [r for r in rows if solved(r) and r["kind"] != "mesh_check"]
@@ -482,7 +485,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
              calibrated_path: str | Path | None = None, pareto_sample: int | None = None,
              max_nfev: int = 200, n_starts: int = 4,
              fit_kinds: Sequence[str] = ("constant", "random"), global_iterations: int = 40,
-             calibrated_config=None) -> dict[str, Any]:
+             calibrated_config=None, start_config=None) -> dict[str, Any]:
     """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`.
 
     `calibrated_config` (a ProcessConfig fitted earlier on the runs of `fit_kinds`) is reported as the
@@ -517,7 +520,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
         if not fit_rows:
             raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} to calibrate on")
         fitted, info = calibrate(fit_rows, process_config, max_nfev=max_nfev, n_starts=n_starts,
-                                 global_iterations=global_iterations)
+                                 global_iterations=global_iterations, start_config=start_config)
         info["fit_kinds"] = list(fit_kinds)
         configs["after"] = fitted
         report["calibration"] = info
@@ -611,6 +614,8 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--starts", type=int, default=4, help="calibration: local fits from this many starts")
     parser.add_argument("--calibrated", default=None,
                         help="report this fitted process config (YAML) as the calibrated model instead of fitting")
+    parser.add_argument("--fit-from", default=None,
+                        help="calibration: start from this process config's coefficients (e.g. the last fit)")
     parser.add_argument("--global-iterations", type=int, default=40,
                         help="calibration: generations of the global search before the local fits (0 = none)")
     args = parser.parse_args(argv)
@@ -619,9 +624,13 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
 
         config = ProcessConfig.from_yaml(args.process_config) if args.process_config else None
         calibrated = ProcessConfig.from_yaml(args.calibrated) if args.calibrated else None
+        fit_from = ProcessConfig.from_yaml(args.fit_from) if args.fit_from else None
+        if fit_from is not None and not args.calibrate:
+            raise ValueError("--fit-from starts a calibration: give --calibrate too")
         report = validate(args.data, args.out, config, args.calibrate, args.calibrated_out if args.calibrate else None,
                           n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k),
-                          global_iterations=args.global_iterations, calibrated_config=calibrated)
+                          global_iterations=args.global_iterations, calibrated_config=calibrated,
+                          start_config=fit_from)
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-validate: {exc}", file=sys.stderr)
         return 1

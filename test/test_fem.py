@@ -560,6 +560,22 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
     assert again["after"]["held_out"]["runs"] == report["after"]["held_out"]["runs"]
 
 
+def test_a_refit_starts_from_the_last_calibration(tmp_path, capsys):
+    from sim_node.process import ProcessConfig
+
+    rows = _synthetic_rows()  # the shipped model's own runs: its coefficients fit exactly
+    last = ProcessConfig.from_dict({"calibration": {"bending_factor": 1.4, "hinge_bending_factor": 0.5}})
+    fitted, info = fv.calibrate(rows, start_config=last, max_nfev=3, n_starts=1, global_iterations=0)
+    assert info["start"]["bending_factor"] == 1.4 and info["start"]["hinge_bending_factor"] == 0.5
+    assert info["cost_before"] > 0 and info["cost_after"] <= info["cost_before"]
+    _write_dataset(tmp_path / "fe", rows)
+    last_path = tmp_path / "last.yaml"
+    last_path.write_text("calibration:\n  bending_factor: 1.4\n")
+    assert fv.main_validate(["--data", str(tmp_path / "fe"), "--out", str(tmp_path / "out"),
+                             "--fit-from", str(last_path)]) == 1
+    assert "--calibrate" in capsys.readouterr().err
+
+
 def _write_dataset(path: Path, rows: list[dict], config: fem.FemConfig | None = None) -> None:
     path.mkdir()
     (path / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
