@@ -254,6 +254,7 @@ CALIBRATION_BOUNDS = {
     "flange_tilt_bhf_kN": (5.0, 100.0), "holder_lift_suppression_kN": (2.0, 2000.0),
     "holder_lift_suppression_exponent": (0.2, 20.0), "die_bending_onset_deg": (0.0, 60.0),
     "flange_tilt_stroke_mm": (0.2, 20.0), "holder_seating_mm": (0.0, 0.01),
+    "holder_lift_memory": (0.0, 1.0),
 }
 
 

@@ -147,6 +147,9 @@ class CalibrationConfig:
       Observation only.
     flange_tilt_bhf_kN: BHF over which the tilt decays by a factor e.
     flange_tilt_stroke_mm: stroke over which the forming of the tilt decays by a factor e.
+    holder_lift_memory: share of the rim's lift that is plastic: each thickening increment suppressed by
+      the BHF it formed under and kept when the BHF rises (0 = all elastic, following the present BHF).
+      Observation only.
     holder_seating_mm: elastic seating of the holder at 100 kN (penalty contact and sheet compression:
       the holder sinks below the sheet's free surface in proportion to the BHF). Observation only.
     die_bending_onset_deg: free-span angle beta up to which the bending term grows linearly from zero
@@ -173,6 +176,7 @@ class CalibrationConfig:
     flange_tilt_bhf_kN: float = 20.0
     flange_tilt_stroke_mm: float = 2.0
     holder_seating_mm: float = 0.0
+    holder_lift_memory: float = 0.0
     holder_lift_suppression_kN: float = 50.0
     holder_lift_suppression_exponent: float = 1.0
     die_bending_onset_deg: float = 0.0
@@ -372,6 +376,7 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(c.flange_tilt_bhf_kN > 0, "calibration.flange_tilt_bhf_kN", "must be > 0")
     _require(c.flange_tilt_stroke_mm > 0, "calibration.flange_tilt_stroke_mm", "must be > 0")
     _require(0 <= c.holder_seating_mm <= 1, "calibration.holder_seating_mm", "must be in [0, 1]")
+    _require(0 <= c.holder_lift_memory <= 1, "calibration.holder_lift_memory", "must be in [0, 1]")
     _require(c.holder_lift_suppression_kN > 0, "calibration.holder_lift_suppression_kN", "must be > 0")
     _require(0 < c.holder_lift_suppression_exponent <= 100, "calibration.holder_lift_suppression_exponent",
              "must be in (0, 100]")
@@ -481,11 +486,23 @@ class _Model:
         b = self.beta(h)
         return tension * np.sin(b) + self.hinge_load_N * np.cos(b)
 
-    def holder_lift(self, rim_radius: np.ndarray, bhf_kN: np.ndarray, tilt_mm: np.ndarray) -> np.ndarray:
-        """Blank-holder offset (mm): rim thickening plus the flange's tilt, less the holder's seating."""
+    def rim_free_thickening(self, rim_radius: np.ndarray) -> np.ndarray:
+        """Thickening (mm) of the rim material at `rim_radius` without a holder."""
+        return _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, np.zeros_like(rim_radius)) - self.s0
+
+    def rim_suppression(self, bhf_kN: np.ndarray) -> np.ndarray:
         c = self.cfg.calibration
-        free = _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, np.zeros_like(bhf_kN)) - self.s0
-        rim = free / (1.0 + bhf_kN / c.holder_lift_suppression_kN) ** c.holder_lift_suppression_exponent
+        return (1.0 + bhf_kN / c.holder_lift_suppression_kN) ** -c.holder_lift_suppression_exponent
+
+    def holder_lift(self, rim_radius: np.ndarray, bhf_kN: np.ndarray, tilt_mm: np.ndarray,
+                    kept_mm: np.ndarray) -> np.ndarray:
+        """Blank-holder offset (mm): rim thickening plus the flange's tilt, less the holder's seating.
+
+        The rim's thickening is partly elastic (it follows the present BHF) and partly plastic
+        (`kept_mm`: each increment suppressed by the BHF it formed under, kept when the BHF rises)."""
+        c = self.cfg.calibration
+        present = self.rim_free_thickening(rim_radius) * self.rim_suppression(bhf_kN)
+        rim = (1.0 - c.holder_lift_memory) * present + c.holder_lift_memory * kept_mm
         return rim * c.holder_lift_factor + tilt_mm - c.holder_seating_mm * bhf_kN / 100.0
 
     def grown_tilt(self, tilt_mm: np.ndarray, bhf_kN: np.ndarray, h0: float, h1: float) -> np.ndarray:
@@ -565,6 +582,7 @@ class _State:
     tension_N: np.ndarray  # (n,) wall tension now
     peak_force_N: np.ndarray  # (n,)
     flange_tilt_mm: np.ndarray  # (n,) tilt lift of the flange (observation only)
+    rim_kept_lift_mm: np.ndarray  # (n,) rim thickening kept from the BHF it formed under (observation only)
     last_observation: np.ndarray  # (n, 4) noise-free observation; frozen once an episode has failed
 
     def take(self, idx: np.ndarray) -> "_State":
@@ -591,6 +609,7 @@ def _initial_state(model: _Model, friction: np.ndarray) -> _State:
         tension_N=np.zeros(n),
         peak_force_N=np.zeros(n),
         flange_tilt_mm=np.zeros(n),
+        rim_kept_lift_mm=np.zeros(n),
         last_observation=_pre_observation(model.cfg, n),
     )
     _update_demand(model, st)
@@ -737,6 +756,10 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         for _ in range(3):
             t_mean = _thickening(model, 0.5 * (R0 + st.entry_origin), 0.5 * (R_new + r_e), bhf_end)
             R_new = np.sqrt(r_e ** 2 + volume / (math.pi * t_mean))
+        if c.holder_lift_memory > 0:
+            grown = model.rim_free_thickening(R_new) - model.rim_free_thickening(R_o)
+            st.rim_kept_lift_mm = np.where(alive, st.rim_kept_lift_mm + grown * model.rim_suppression(bhf),
+                                           st.rim_kept_lift_mm)
         st.rim_radius = np.where(alive, R_new, R_o)
         st.flange_tilt_mm = np.where(alive, model.grown_tilt(st.flange_tilt_mm, bhf, h0, h1), st.flange_tilt_mm)
         st.flange_thickness = np.where(alive, t_mean, st.flange_thickness)
@@ -753,7 +776,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
 def _observe(model: _Model, st: _State, h: float) -> np.ndarray:
     """Noise-free observation rows (n, 4) at stroke h after a stage (torn episodes keep their last)."""
     force = model.punch_force(st.tension_N, h)
-    lift = model.holder_lift(st.rim_radius, st.bhf_kN.astype(float), st.flange_tilt_mm)
+    lift = model.holder_lift(st.rim_radius, st.bhf_kN.astype(float), st.flange_tilt_mm, st.rim_kept_lift_mm)
     obs = np.stack([force, _mean_infeed(model, st, h), lift, st.bhf_kN.astype(float)], axis=1)
     st.last_observation = np.where(st.failed_before_stage[:, None], st.last_observation, obs)
     return st.last_observation.copy()

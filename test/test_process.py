@@ -288,6 +288,19 @@ def test_flange_tilt_forms_early_under_a_light_holder_and_a_firm_one_flattens_it
                                atol=1e-12)
 
 
+def test_plastic_rim_thickening_outlasts_a_firmer_holder() -> None:
+    """With holder_lift_memory the rim keeps the thickening it gained under a light holder when the BHF
+    rises, and a holder lightened late lifts less than one light from the start; constant BHF: no change."""
+    schedules = np.array([[0, 0, 0, 0, 0], [6, 6, 6, 6, 6], [0, 0, 6, 6, 6], [6, 6, 0, 0, 0]])
+    elastic = simulate_schedules(schedules, 0.028)["observations"][:, 1:, 2]
+    plastic = simulate_schedules(schedules, 0.028, ProcessConfig.from_dict(
+        {"calibration": {"holder_lift_memory": 1.0}}))["observations"][:, 1:, 2]
+    np.testing.assert_allclose(plastic[:2], elastic[:2], rtol=1e-3, atol=1e-5)  # (the stage-1 ramp from 10 kN)
+    assert np.all(plastic[2, 2:] > elastic[2, 2:] + 0.01)  # light then firm: the early thickening stays
+    assert np.all(plastic[3, 2:] < plastic[0, 2:] - 0.01)  # firm then light: less than light all along
+    assert np.all(plastic[3, 2:] < elastic[3, 2:])
+
+
 def test_gradual_die_bending_lets_the_flange_move_in_the_first_stage() -> None:
     """With Siebel's bending term from the first mm the wall alone stretches at 2 mm (the mean infeed is
     negative: material moves out along the stretched profile); a gradual onset draws the flange in."""
