@@ -13,6 +13,7 @@ import argparse
 import csv
 import json
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -411,8 +412,9 @@ def mesh_convergence(rows: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
 
 # Weight of each quantity's residual group in the calibration: every group counts as much as one
 # value, whatever its length (15 stage values of an observable would otherwise drown the rewards),
-# times this factor. The rewards are what the learner sees, hence the larger share.
-CALIBRATION_WEIGHTS = {"punch_force_N": 1.0, "blank_infeed_mm": 1.0, "bh_offset_mm": 0.5, "rim_draw_in_mm": 1.0,
+# times this factor. The rewards are what the learner sees, hence the larger share. (The holder offset
+# counted half until the model could represent the holder's tilt and memory, issue 7 session 3.)
+CALIBRATION_WEIGHTS = {"punch_force_N": 1.0, "blank_infeed_mm": 1.0, "bh_offset_mm": 1.0, "rim_draw_in_mm": 1.0,
                        "min_thickness_mm": 1.0, "reward_infeed": 2.0, "reward_thickness": 2.0}
 
 
@@ -486,12 +488,22 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
              calibrated_path: str | Path | None = None, pareto_sample: int | None = None,
              max_nfev: int = 200, n_starts: int = 4,
              fit_kinds: Sequence[str] = ("constant", "random"), global_iterations: int = 40,
-             calibrated_config=None, start_config=None) -> dict[str, Any]:
+             calibrated_config=None, start_config=None, hold_out: str | None = None) -> dict[str, Any]:
     """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`.
 
+    The fit uses the runs of `fit_kinds` whose id does not match the regular expression `hold_out`;
+    the errors on all other runs are reported as held out.
     `calibrated_config` (a ProcessConfig fitted earlier on the runs of `fit_kinds`) is reported as the
     calibrated model without refitting: runs added to the dataset since are then held out of its fit.
     """
+    try:
+        held_pattern = re.compile(hold_out) if hold_out else None
+    except re.error as exc:
+        raise ValueError(f"hold_out is not a regular expression: {hold_out!r} ({exc})") from None
+
+    def in_fit(row: dict[str, Any]) -> bool:
+        return row["kind"] in fit_kinds and not (held_pattern and held_pattern.search(row["run_id"]))
+
     rows = load_runs(data_dir)
     if not rows:
         raise fem.FemError(f"no FE runs in {Path(data_dir) / 'runs.jsonl'}: run morl-fe-dataset first")
@@ -515,14 +527,14 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
             raise ValueError("give either a calibrated config or do_calibrate, not both")
         configs["after"] = calibrated_config
         report["calibration"] = {"coefficients": calibrated_config.to_dict()["calibration"], "fit_kinds": list(fit_kinds),
-                                 "refitted": False}
+                                 "hold_out": hold_out, "refitted": False}
     if do_calibrate and usable:
-        fit_rows = [r for r in usable if r["kind"] in fit_kinds]
+        fit_rows = [r for r in usable if in_fit(r)]
         if not fit_rows:
-            raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} to calibrate on")
+            raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} outside hold_out {hold_out!r} to calibrate on")
         fitted, info = calibrate(fit_rows, process_config, max_nfev=max_nfev, n_starts=n_starts,
                                  global_iterations=global_iterations, start_config=start_config)
-        info["fit_kinds"] = list(fit_kinds)
+        info["fit_kinds"], info["hold_out"] = list(fit_kinds), hold_out
         configs["after"] = fitted
         report["calibration"] = info
         if calibrated_path:
@@ -533,7 +545,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
             Path(calibrated_path).write_text(
                 f"# Fast-model coefficients fitted to the CalculiX dataset {data_dir} (FE config "
                 f"{fe_config.fingerprint()}) by morl-fe-validate --calibrate:\n# {info['runs_used']} runs of kinds "
-                f"{list(fit_kinds)}, cost {info['cost_before']:.4g} -> {info['cost_after']:.4g}. Report: {out}/validation.md\n"
+                f"{list(fit_kinds)} (held out: {hold_out or 'none'}), cost {info['cost_before']:.4g} -> {info['cost_after']:.4g}. Report: {out}/validation.md\n"
                 + yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
     for label, config in configs.items():
         if not usable:
@@ -548,7 +560,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                          "trends_agree": all(t["agrees"] for t in trends),
                          "mean_reward_error_points": float(np.mean([
                              np.mean(np.abs(np.asarray(fast[n]) - _array(usable, n))) for n in REWARD_TERMS]))}
-        held_out = [k for k, r in enumerate(usable) if r["kind"] not in fit_kinds]
+        held_out = [k for k, r in enumerate(usable) if not in_fit(r)]
         if label == "after" and held_out:
             # Runs the fit never saw (schedules that are not constant): the calibration's out-of-sample test.
             sub = {name: np.asarray(v)[held_out] for name, v in fast.items()}
@@ -581,7 +593,7 @@ def _markdown(report: dict[str, Any]) -> str:
                       f"fast {fa['fast_failed']}, same verdict in {fa['agree']} runs", ""]
         if part.get("held_out"):
             ho = part["held_out"]
-            lines += [f"Held out of the fit ({ho['runs']} runs of other kinds): mean reward error "
+            lines += [f"Held out of the fit ({ho['runs']} runs): mean reward error "
                       f"{ho['mean_reward_error_points']:.2f} points", "", "| quantity | mean abs | max abs | mean rel | max rel |",
                       "| --- | --- | --- | --- | --- |"]
             for name, e in ho["errors"].items():
@@ -615,6 +627,8 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--starts", type=int, default=4, help="calibration: local fits from this many starts")
     parser.add_argument("--calibrated", default=None,
                         help="report this fitted process config (YAML) as the calibrated model instead of fitting")
+    parser.add_argument("--hold-out", default=None,
+                        help="regular expression: runs whose id matches stay out of the fit (held-out test)")
     parser.add_argument("--fit-from", default=None,
                         help="calibration: start from this process config's coefficients (e.g. the last fit)")
     parser.add_argument("--global-iterations", type=int, default=40,
@@ -631,7 +645,7 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
         report = validate(args.data, args.out, config, args.calibrate, args.calibrated_out if args.calibrate else None,
                           n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k),
                           global_iterations=args.global_iterations, calibrated_config=calibrated,
-                          start_config=fit_from)
+                          start_config=fit_from, hold_out=args.hold_out)
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-validate: {exc}", file=sys.stderr)
         return 1

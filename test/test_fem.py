@@ -560,6 +560,20 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
     assert again["after"]["held_out"]["runs"] == report["after"]["held_out"]["runs"]
 
 
+def test_runs_matching_hold_out_stay_out_of_the_fit(tmp_path):
+    rows = _synthetic_rows()
+    for r in rows[::2]:
+        r["kind"] = "random"
+    _write_dataset(tmp_path / "fe", rows)
+    held = {r["run_id"] for r in rows if r["run_id"] in ("r10", "r11", "r12", "r13")}
+    report = fv.validate(tmp_path / "fe", tmp_path / "out", do_calibrate=True, pareto_sample=10, max_nfev=2,
+                         n_starts=1, fit_kinds=("constant", "random"), global_iterations=0, hold_out="^r1[0-3]$")
+    assert report["calibration"]["runs_used"] == len(rows) - len(held)
+    assert report["after"]["held_out"]["runs"] == len(held) and report["calibration"]["hold_out"] == "^r1[0-3]$"
+    with pytest.raises(ValueError, match="regular expression"):
+        fv.validate(tmp_path / "fe", tmp_path / "out", do_calibrate=True, hold_out="r1[")
+
+
 def test_a_refit_starts_from_the_last_calibration(tmp_path, capsys):
     from sim_node.process import ProcessConfig
 
