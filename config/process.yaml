@@ -31,6 +31,7 @@ calibration: {flange_resistance_factor: 1.1, bending_factor: 1.0, bending_under_
   stroke_offset_mm: 0.0, depth_factor: 0.89, holder_lift_factor: 1.0, flange_thickening_factor: 1.0,
   hinge_bending_factor: 0.0, flange_tilt_mm: 0.0, flange_tilt_bhf_kN: 20.0,
   flange_tilt_stroke_mm: 2.0, holder_seating_mm: 0.0, holder_lift_memory: 0.0,
+  holder_lift_pressure_exponent: 0.0,
   holder_lift_suppression_kN: 50.0,
   holder_lift_suppression_exponent: 1.0, die_bending_onset_deg: 0.0}
 

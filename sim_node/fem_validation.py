@@ -251,11 +251,11 @@ CALIBRATION_BOUNDS = {
     "bending_under_tension_factor": (0.1, 1.0), "contact_support_MPa": (0.0, 10000.0),
     "punch_arc_load_transfer_per_rad": (0.0, 1.5), "thickening_suppression_kN": (5.0, 500.0),
     "stroke_offset_mm": (0.0, 1.9), "depth_factor": (0.5, 1.0), "holder_lift_factor": (0.1, 4.0),
-    "flange_thickening_factor": (0.5, 4.0), "hinge_bending_factor": (0.0, 3.0), "flange_tilt_mm": (0.0, 0.5),
+    "flange_thickening_factor": (0.5, 4.0), "hinge_bending_factor": (0.0, 3.0), "flange_tilt_mm": (0.0, 1.0),
     "flange_tilt_bhf_kN": (5.0, 100.0), "holder_lift_suppression_kN": (2.0, 2000.0),
     "holder_lift_suppression_exponent": (0.2, 20.0), "die_bending_onset_deg": (0.0, 60.0),
     "flange_tilt_stroke_mm": (0.2, 20.0), "holder_seating_mm": (0.0, 0.01),
-    "holder_lift_memory": (0.0, 1.0),
+    "holder_lift_memory": (0.0, 1.0), "holder_lift_pressure_exponent": (0.0, 2.0),
 }
 
 

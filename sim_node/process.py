@@ -147,6 +147,9 @@ class CalibrationConfig:
       Observation only.
     flange_tilt_bhf_kN: BHF over which the tilt decays by a factor e.
     flange_tilt_stroke_mm: stroke over which the forming of the tilt decays by a factor e.
+    holder_lift_pressure_exponent: k in the rim lift's suppression force F (A0 / A)^k, A the flange's
+      area under the holder (A0 at the start): 0 = the force alone, 1 = the holder's mean pressure (a
+      narrowing flange late in the stroke is pressed harder by the same BHF). Observation only.
     holder_lift_memory: share of the rim's lift that is plastic: each thickening increment suppressed by
       the BHF it formed under and kept when the BHF rises (0 = all elastic, following the present BHF).
       Observation only.
@@ -177,6 +180,7 @@ class CalibrationConfig:
     flange_tilt_stroke_mm: float = 2.0
     holder_seating_mm: float = 0.0
     holder_lift_memory: float = 0.0
+    holder_lift_pressure_exponent: float = 0.0
     holder_lift_suppression_kN: float = 50.0
     holder_lift_suppression_exponent: float = 1.0
     die_bending_onset_deg: float = 0.0
@@ -377,6 +381,8 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(c.flange_tilt_stroke_mm > 0, "calibration.flange_tilt_stroke_mm", "must be > 0")
     _require(0 <= c.holder_seating_mm <= 1, "calibration.holder_seating_mm", "must be in [0, 1]")
     _require(0 <= c.holder_lift_memory <= 1, "calibration.holder_lift_memory", "must be in [0, 1]")
+    _require(0 <= c.holder_lift_pressure_exponent <= 3, "calibration.holder_lift_pressure_exponent",
+             "must be in [0, 3]")
     _require(c.holder_lift_suppression_kN > 0, "calibration.holder_lift_suppression_kN", "must be > 0")
     _require(0 < c.holder_lift_suppression_exponent <= 100, "calibration.holder_lift_suppression_exponent",
              "must be in (0, 100]")
@@ -462,6 +468,7 @@ class _Model:
         self.bending_onset = [np.ones(len(h) - 1) if onset == 0 else
                               np.minimum(1.0, self.beta(0.5 * (h[1:] + h[:-1])) / onset) for h in self.stage_h]
         # two plastic hinges of the free span: moment 2 * 2 pi r_w M_p over the horizontal lever dx
+        self.flange_area0 = math.pi * (self.R0 ** 2 - self.r_e ** 2)
         plastic_moment = _PLANE_STRAIN_FACTOR * m.yield_stress_MPa * s0 ** 2 / 4.0  # N mm per mm
         self.hinge_load_N = c.hinge_bending_factor * 2.0 * 2 * math.pi * self.r_w * plastic_moment / self.dx
 
@@ -490,9 +497,16 @@ class _Model:
         """Thickening (mm) of the rim material at `rim_radius` without a holder."""
         return _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, np.zeros_like(rim_radius)) - self.s0
 
-    def rim_suppression(self, bhf_kN: np.ndarray) -> np.ndarray:
+    def rim_suppression(self, bhf_kN: np.ndarray, rim_radius: np.ndarray) -> np.ndarray:
+        """Share of the rim's free thickening left under the holder: 1 / (1 + F_eff / F_l)^p, with the
+        force scaled by the holder's contact pressure, F_eff = F (A0 / A)^k (A the flange's area)."""
         c = self.cfg.calibration
-        return (1.0 + bhf_kN / c.holder_lift_suppression_kN) ** -c.holder_lift_suppression_exponent
+        force = bhf_kN
+        if c.holder_lift_pressure_exponent != 0:
+            width_floor = math.pi * ((self.r_e + self.s0) ** 2 - self.r_e ** 2)  # a rim one sheet thick wide
+            area = np.maximum(math.pi * (rim_radius ** 2 - self.r_e ** 2), width_floor)
+            force = bhf_kN * (self.flange_area0 / area) ** c.holder_lift_pressure_exponent
+        return (1.0 + force / c.holder_lift_suppression_kN) ** -c.holder_lift_suppression_exponent
 
     def holder_lift(self, rim_radius: np.ndarray, bhf_kN: np.ndarray, tilt_mm: np.ndarray,
                     kept_mm: np.ndarray) -> np.ndarray:
@@ -501,7 +515,7 @@ class _Model:
         The rim's thickening is partly elastic (it follows the present BHF) and partly plastic
         (`kept_mm`: each increment suppressed by the BHF it formed under, kept when the BHF rises)."""
         c = self.cfg.calibration
-        present = self.rim_free_thickening(rim_radius) * self.rim_suppression(bhf_kN)
+        present = self.rim_free_thickening(rim_radius) * self.rim_suppression(bhf_kN, rim_radius)
         rim = (1.0 - c.holder_lift_memory) * present + c.holder_lift_memory * kept_mm
         return rim * c.holder_lift_factor + tilt_mm - c.holder_seating_mm * bhf_kN / 100.0
 
@@ -758,7 +772,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
             R_new = np.sqrt(r_e ** 2 + volume / (math.pi * t_mean))
         if c.holder_lift_memory > 0:
             grown = model.rim_free_thickening(R_new) - model.rim_free_thickening(R_o)
-            st.rim_kept_lift_mm = np.where(alive, st.rim_kept_lift_mm + grown * model.rim_suppression(bhf),
+            st.rim_kept_lift_mm = np.where(alive, st.rim_kept_lift_mm + grown * model.rim_suppression(bhf, R_new),
                                            st.rim_kept_lift_mm)
         st.rim_radius = np.where(alive, R_new, R_o)
         st.flange_tilt_mm = np.where(alive, model.grown_tilt(st.flange_tilt_mm, bhf, h0, h1), st.flange_tilt_mm)

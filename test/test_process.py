@@ -301,6 +301,17 @@ def test_plastic_rim_thickening_outlasts_a_firmer_holder() -> None:
     assert np.all(plastic[3, 2:] < elastic[3, 2:])
 
 
+def test_a_narrowing_flange_under_pressure_lifts_the_holder_less_late_in_the_stroke() -> None:
+    """holder_lift_pressure_exponent = 1 suppresses the rim lift by the holder's pressure: the same BHF
+    on a narrower flange flattens it more, so late stages lose more lift than early ones."""
+    by_force = simulate_schedules(CONSTANT, 0.028)["observations"][:, 2:, 2]
+    by_pressure = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict(
+        {"calibration": {"holder_lift_pressure_exponent": 1.0}}))["observations"][:, 2:, 2]
+    kept = by_pressure / by_force
+    assert np.all(kept <= 1.0 + 1e-12) and np.all(np.diff(kept, axis=1) < 0)
+    assert np.all(np.diff(kept[:, -1]) < 0)  # and the more so, the firmer the holder
+
+
 def test_gradual_die_bending_lets_the_flange_move_in_the_first_stage() -> None:
     """With Siebel's bending term from the first mm the wall alone stretches at 2 mm (the mean infeed is
     negative: material moves out along the stretched profile); a gradual onset draws the flange in."""
