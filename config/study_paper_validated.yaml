@@ -1,6 +1,7 @@
 # The seed paper's study exactly (section IV, Fig. 3-5), as config/study_paper_core.yaml, on the fast
 # model calibrated to the CalculiX reference (config/process_calibrated.yaml, fitted by
-#   morl-fe-validate --data data/fe/cax8 --calibrate --fit-kinds constant; report data/fe/cax8/validation).
+#   morl-fe-validate --data data/fe/cax8 --calibrate --fit-kinds constant,random --hold-out "random0[2-3]";
+#   report data/fe/cax8/validation).
 # Run with
 #   morl-study config/study_paper_validated.yaml --results results/paper_validated
 # Every variant runs the same task sequences, friction and noise draws (paired comparison).
