@@ -553,6 +553,29 @@ class _Model:
                 + 2 * math.pi * self.a_d * (self.r_e * b - self.a_d * (1 - np.cos(b)))
                 + 2 * math.pi * r_mid_span * self.span_length(h))
 
+    def radius_at_area(self, h: float, n: int = 4096):
+        """r(a) along the profile at stroke h as a fast lookup on a uniform grid of the cumulative area
+        (profile_table's r(a), resampled; cached per h, the stage ends being few)."""
+        cache = self.__dict__.setdefault("_radius_at_area", {})
+        if h not in cache:
+            a_prof, r_prof = self.profile_table(h)
+            grid = np.interp(np.linspace(0.0, a_prof[-1], n), a_prof, r_prof)
+            scale = (n - 1) / a_prof[-1]
+
+            slope = np.append(np.diff(grid), 0.0)
+
+            def lookup(area: np.ndarray) -> np.ndarray:
+                x = area * scale
+                np.clip(x, 0.0, n - 1.000001, out=x)
+                i = x.astype(np.intp)
+                x -= i
+                x *= slope[i]
+                x += grid[i]
+                return x
+
+            cache[h] = lookup
+        return cache[h]
+
     def profile_table(self, h: float, n: int = 256) -> tuple[np.ndarray, np.ndarray]:
         """(cumulative area from the axis, radius) along the mid-surface profile up to r_e."""
         b = float(self.beta(h))
@@ -812,18 +835,22 @@ def _mean_infeed(model: _Model, st: _State, h: float) -> np.ndarray:
     # drawn material: the punch face does not stretch and each ring keeps its own stretch, so a material
     # point's place on the profile follows from cumulative areas, original (volume / s0) -> current;
     # the radial displacement is integrated over original radius with Gauss points in every ring
-    a_prof, r_prof = model.profile_table(h)
+    radius_at_area = model.radius_at_area(h)
     face = math.pi * model.r_flat ** 2
     a_orig = face + np.cumsum(st.ring_volume / s0, axis=1)
     a_now = face + np.cumsum(st.ring_weight * st.ring_E, axis=1)
-    a_orig0 = np.concatenate([np.full_like(a_orig[:, :1], face), a_orig[:, :-1]], axis=1)
     a_now0 = np.concatenate([np.full_like(a_now[:, :1], face), a_now[:, :-1]], axis=1)
-    rho0, rho1 = np.sqrt(a_orig0 / math.pi), np.sqrt(a_orig / math.pi)
-    rho = rho0[..., None] + (rho1 - rho0)[..., None] * _RING_GAUSS_X  # (n, M, points)
-    frac = np.where((a_orig > a_orig0)[..., None],
-                    (math.pi * rho ** 2 - a_orig0[..., None]) / np.maximum(a_orig - a_orig0, 1e-300)[..., None], 0.0)
-    r = np.interp(a_now0[..., None] + frac * (a_now - a_now0)[..., None], a_prof, r_prof)
-    drawn = np.einsum("nmk,k,nm->n", rho - r, _RING_GAUSS_W, rho1 - rho0)  # the face does not move
+    rho1 = np.sqrt(a_orig / math.pi)
+    rho0 = np.concatenate([np.full_like(rho1[:, :1], model.r_flat), rho1[:, :-1]], axis=1)
+    width = rho1 - rho0
+    # Gauss point g of a ring sits at rho0 + width g; its share of the ring's original area,
+    # (rho^2 - rho0^2) / (rho1^2 - rho0^2) = (2 rho0 g + width g^2) / (rho0 + rho1), maps linearly
+    # onto the ring's current area
+    grown = (a_now - a_now0) / (rho0 + rho1)
+    g = _RING_GAUSS_X
+    r = radius_at_area(a_now0[..., None] + (2.0 * rho0 * grown)[..., None] * g + (width * grown)[..., None] * g ** 2)
+    # integral of (rho - r) d rho over the rings (the punch face does not move)
+    drawn = 0.5 * (rho1[:, -1] ** 2 - model.r_flat ** 2) - np.einsum("nmk,k,nm->n", r, _RING_GAUSS_W, width)
     return (flange + drawn) / R0
 
 
