@@ -467,8 +467,9 @@ class _Model:
         onset = math.radians(c.die_bending_onset_deg)
         self.bending_onset = [np.ones(len(h) - 1) if onset == 0 else
                               np.minimum(1.0, self.beta(0.5 * (h[1:] + h[:-1])) / onset) for h in self.stage_h]
+        self.flange_area0 = math.pi * (self.R0 ** 2 - self.r_e ** 2)  # under the holder at the start
+        self._radius_lookups: dict[float, Any] = {}  # radius_at_area per stroke
         # two plastic hinges of the free span: moment 2 * 2 pi r_w M_p over the horizontal lever dx
-        self.flange_area0 = math.pi * (self.R0 ** 2 - self.r_e ** 2)
         plastic_moment = _PLANE_STRAIN_FACTOR * m.yield_stress_MPa * s0 ** 2 / 4.0  # N mm per mm
         self.hinge_load_N = c.hinge_bending_factor * 2.0 * 2 * math.pi * self.r_w * plastic_moment / self.dx
 
@@ -556,13 +557,12 @@ class _Model:
     def radius_at_area(self, h: float, n: int = 4096):
         """r(a) along the profile at stroke h as a fast lookup on a uniform grid of the cumulative area
         (profile_table's r(a), resampled; cached per h, the stage ends being few)."""
-        cache = self.__dict__.setdefault("_radius_at_area", {})
+        cache = self._radius_lookups
         if h not in cache:
             a_prof, r_prof = self.profile_table(h)
             grid = np.interp(np.linspace(0.0, a_prof[-1], n), a_prof, r_prof)
-            scale = (n - 1) / a_prof[-1]
-
             slope = np.append(np.diff(grid), 0.0)
+            scale = (n - 1) / a_prof[-1]
 
             def lookup(area: np.ndarray) -> np.ndarray:
                 x = area * scale
