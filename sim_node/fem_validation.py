@@ -562,7 +562,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                              np.mean(np.abs(np.asarray(fast[n]) - _array(usable, n))) for n in REWARD_TERMS]))}
         held_out = [k for k, r in enumerate(usable) if not in_fit(r)]
         if label == "after" and held_out:
-            # Runs the fit never saw (schedules that are not constant): the calibration's out-of-sample test.
+            # Runs the fit never saw (other kinds, or matched by hold_out): the calibration's out-of-sample test.
             sub = {name: np.asarray(v)[held_out] for name, v in fast.items()}
             rows_out = [usable[k] for k in held_out]
             report[label]["held_out"] = {
