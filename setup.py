@@ -9,18 +9,18 @@ PACKAGE = "morl_control"
 # same programs under names that are unambiguous on a pip-only PATH.
 ENTRY_POINTS = {
     "press": "sim_node.node:main",
-    "agent": "morl_control.node:main",
-    "reconfigure": "morl_control.reconfigure:main",
-    "replay": "morl_control.replay:main",
+    "agent": "morl_control.ros.agent_node:main",
+    "reconfigure": "morl_control.ros.reconfigure:main",
+    "replay": "morl_control.log.replay:main",
 }
 ALIASES = {
     "morl-press": "sim_node.node:main",
-    "morl-agent": "morl_control.node:main",
-    "morl-reconfigure": "morl_control.reconfigure:main",
-    "morl-replay": "morl_control.replay:main",
-    "morl-run": "morl_control.run:main",
+    "morl-agent": "morl_control.ros.agent_node:main",
+    "morl-reconfigure": "morl_control.ros.reconfigure:main",
+    "morl-replay": "morl_control.log.replay:main",
+    "morl-run": "morl_control.ros.run:main",
     "morl-solution-space": "sim_node.solution_space:main",
-    "morl-study": "morl_control.study:main",
+    "morl-study": "morl_control.study.experiment:main",
     "morl-fe-dataset": "sim_node.fem_validation:main_dataset",
     "morl-fe-validate": "sim_node.fem_validation:main_validate",
 }
@@ -28,7 +28,7 @@ ALIASES = {
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["morl_control", "morl_control.*", "sim_node", "sim_node.*"]),
+    packages=find_packages(include=["morl_control", "morl_control.*", "morl_interfaces", "morl_interfaces.*", "sim_node", "sim_node.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),

@@ -33,12 +33,12 @@ def main(argv=None) -> int:
     from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import Float64MultiArray
 
-    from morl_control.episode_log import read_log
-    from morl_control.messages import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
-    from morl_control.ros_io import from_msg, qos_for, to_msg
+    from morl_control.log.episode_log import read_log
+    from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
+    from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 
     work = Path(tempfile.mkdtemp(prefix="burst-"))
-    agent = start("agent", "morl_control.node", "agent.yaml", {
+    agent = start("agent", "morl_control.ros.agent_node", "agent.yaml", {
         "log_path": work / "burst.mcap", "checkpoint_path": work / "agent.pt", "stats_path": work / "stats.json"}, work)
     press = start("press", "sim_node.node", "press.yaml", {"episodes": 0}, work)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)

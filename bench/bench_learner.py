@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from morl_control.evaluation import evaluate_greedy, oracle_reference
-from morl_control.nfq import BatchedMorlNfq, LearnerConfig
+from morl_control.learning.evaluation import evaluate_greedy, oracle_reference
+from morl_control.learning.nfq import BatchedMorlNfq, LearnerConfig
 from sim_node.process import DeepDrawingProcess
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -40,7 +40,7 @@ def random_dataset(learner: BatchedMorlNfq, n: int, seed: int = 0) -> None:
 
 def bench_retrain_time(sizes=(250, 1000, 4000), repeats: int = 3) -> dict:
     """Retraining time of one learner (K = 1, the live agent), current fit and the old autograd fit alternated."""
-    import morl_control.nfq as nfq_module
+    import morl_control.learning.nfq as nfq_module
 
     fits = {"new": nfq_module.fit_lbfgs_batched, "old": fit_lbfgs_batched_autograd}
     out = {}
@@ -131,7 +131,7 @@ def main() -> None:
         seeds, episodes = (2, 200) if args.quick else (args.seeds, args.episodes)
         results["quality"] = bench_quality(seeds, episodes, 500 if args.quick else 2000)
         # the same run with the old autograd fit: the speed work must not change learning quality
-        import morl_control.nfq as nfq_module
+        import morl_control.learning.nfq as nfq_module
 
         current = nfq_module.fit_lbfgs_batched
         nfq_module.fit_lbfgs_batched = fit_lbfgs_batched_autograd

@@ -68,12 +68,12 @@ def main(argv=None) -> int:
     from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import Float64MultiArray
 
-    from morl_control.episode_log import find_parts, read_run
-    from morl_control.messages import ACTIVE_WEIGHTS, STATUS, WEIGHTS
-    from morl_control.ros_io import from_msg, qos_for, to_msg
+    from morl_control.log.episode_log import find_parts, read_run
+    from morl_interfaces.topics import ACTIVE_WEIGHTS, STATUS, WEIGHTS
+    from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 
     work = Path(tempfile.mkdtemp(prefix="soak-"))
-    agent = start("agent", "morl_control.node", "agent.yaml", {
+    agent = start("agent", "morl_control.ros.agent_node", "agent.yaml", {
         "log_path": work / "soak.mcap", "checkpoint_path": work / "agent.pt", "stats_path": work / "stats.json",
         "w_infeed": TASKS[0][0], "w_thickness": TASKS[0][1], "log_rotate_episodes": args.log_rotate_episodes}, work)
     press = start("press", "sim_node.node", "press.yaml", {"episodes": args.episodes}, work)

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import morl_control.nfq as nfq_module
-from morl_control.nfq import BatchedMorlNfq, LearnerConfig
-from morl_control.qfunction import FitResult, LbfgsSettings, NetworkSpec, fit_lbfgs_batched, init_parameters
-from morl_control.study import StudyConfig, task_sequences
+import morl_control.learning.nfq as nfq_module
+from morl_control.learning.nfq import BatchedMorlNfq, LearnerConfig
+from morl_control.learning.qfunction import FitResult, LbfgsSettings, NetworkSpec, fit_lbfgs_batched, init_parameters
+from morl_control.study.experiment import StudyConfig, task_sequences
 from sim_node.process import DeepDrawingProcess
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -236,7 +236,7 @@ def slice_check(full: StudyConfig, fit_costs: dict[str, tuple[float, float]], ac
     simulator, greedy evaluations and record writing that the model leaves out."""
     import tempfile
 
-    from morl_control.study import run_unit
+    from morl_control.study.experiment import run_unit
 
     one_task = full.replace(tasks_per_sequence=1)
     out = {}
@@ -324,7 +324,7 @@ def main() -> int:
         run_dir = ROOT / "out" / "bench_quick"
         subprocess.run(["rm", "-rf", str(run_dir)], check=True)
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "morl_control.study", str(ROOT / "config" / "study_quick.yaml"),
+        subprocess.run([sys.executable, "-m", "morl_control.study.experiment", str(ROOT / "config" / "study_quick.yaml"),
                         "--run-dir", str(run_dir), "--no-progress"], check=True)
         measured = time.perf_counter() - start
     else:

@@ -1,12 +1,12 @@
 """The learner's L-BFGS fit as it was before the speed work (issue 5): autograd gradient, every
 line-search trial evaluates all K learners. Kept only so the benchmarks can measure old and new side by
-side in one run (bench_study.py, bench_learner.py); the learner uses morl_control.qfunction.
+side in one run (bench_study.py, bench_learner.py); the learner uses morl_control.learning.qfunction.
 """
 from __future__ import annotations
 
 import torch
 
-from morl_control.qfunction import DTYPE, FitResult, LbfgsSettings, NetworkSpec, masked_mse
+from morl_control.learning.qfunction import DTYPE, FitResult, LbfgsSettings, NetworkSpec, masked_mse
 
 
 def _loss_and_grad(spec, theta, x, y, mask):

@@ -1,4 +1,4 @@
-# MORL-NFQ learner defaults (read by morl_control.nfq.LearnerConfig.from_yaml / from_dict).
+# MORL-NFQ learner defaults (read by morl_control.learning.nfq.LearnerConfig.from_yaml / from_dict).
 # Values are the seed paper's where it gives one; see README.md "Design decisions" for the rest.
 variant: morl                 # morl | baseline | relabelled | weight_conditioned
 update: off_policy            # off_policy (component-wise Q-learning target) | on_policy (SARSA, a' sampled)

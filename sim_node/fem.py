@@ -41,8 +41,8 @@ from sim_node import process as reference_process
 # describe the same process take their defaults from there, so the two backends cannot drift apart.
 _REFERENCE = reference_process.ProcessConfig()
 
-OBSERVATION_FIELDS = ("punch_force_N", "blank_infeed_mm", "bh_offset_mm", "bhf_applied_kN")
-REWARD_FIELDS = ("infeed", "thickness")
+OBSERVATION_FIELDS = reference_process.OBSERVATION_FIELDS
+REWARD_FIELDS = reference_process.REWARD_FIELDS
 # CalculiX expands axisymmetric elements into a 2-degree wedge; printed reaction forces are the wedge's.
 WEDGE_TO_FULL_CIRCLE = 180.0
 

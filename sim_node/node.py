@@ -29,8 +29,8 @@ import rclpy
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from morl_control.messages import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, MessageError
-from morl_control.ros_io import from_msg, init_node_process, qos_for, to_msg
+from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, MessageError
+from morl_interfaces.ros_io import from_msg, init_node_process, qos_for, to_msg
 
 MODES = ("lockstep", "timed")
 

@@ -30,10 +30,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-N_STAGES = 5
-N_ACTIONS = 7
-OBSERVATION_FIELDS = ("punch_force_N", "blank_infeed_mm", "bh_offset_mm", "bhf_applied_kN")
-REWARD_FIELDS = ("infeed", "thickness")
+from morl_interfaces.facts import DEFAULT_BHF_LEVELS_KN, N_ACTIONS, N_STAGES
+from morl_interfaces.facts import OBJECTIVES as REWARD_FIELDS
+from morl_interfaces.facts import OBSERVATION_VALUE_FIELDS as OBSERVATION_FIELDS
 
 _SQRT3_2 = math.sqrt(3.0) / 2.0  # plane strain: |thickness strain| = (sqrt3/2) * equivalent strain
 _PLANE_STRAIN_FACTOR = 2.0 / math.sqrt(3.0)  # plane-strain yield stress / uniaxial flow stress
@@ -69,7 +68,7 @@ class MaterialConfig:
 class ScheduleConfig:
     """BHF actions and the displacement-controlled stroke."""
 
-    bhf_levels_kN: tuple[float, ...] = (20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 140.0)
+    bhf_levels_kN: tuple[float, ...] = DEFAULT_BHF_LEVELS_KN
     prestage_bhf_kN: float = 10.0
     stroke_mm: tuple[float, ...] = (2.0, 7.0, 13.0, 19.0, 25.0)
 

@@ -19,6 +19,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from morl_interfaces import scalarization
 from sim_node import process as P
 from sim_node.process import N_ACTIONS, N_STAGES, ProcessConfig
 
@@ -88,15 +89,8 @@ def enumerate_solution_space(config: ProcessConfig | None = None) -> SolutionSpa
 
 # ------------------------------------------------------------------------------- scalarization
 def harmonic_mean(rewards: np.ndarray, weights: Sequence[float]) -> np.ndarray:
-    """Weighted harmonic mean over the last axis; 0 where a positively weighted term is 0."""
-    w = np.asarray(weights, dtype=float)
-    if w.shape != (2,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
-        raise ValueError(f"weights must be two finite non-negative numbers with a positive sum, got {weights!r}")
-    r = np.asarray(rewards, dtype=float)
-    zero = np.any((r <= 0) & (w > 0), axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        h = w.sum() / np.sum(np.where(w > 0, w / np.where(r > 0, r, 1.0), 0.0), axis=-1)
-    return np.where(zero, 0.0, h)
+    """Weighted harmonic mean of reward vectors, with the weights checked (ValueError names the problem)."""
+    return scalarization.harmonic_mean(rewards, scalarization.validate_weights(weights))
 
 
 def pareto_mask(points: np.ndarray) -> np.ndarray:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from morl_control.nfq import BatchedMorlNfq, StateNormalizer
+from morl_control.learning.nfq import BatchedMorlNfq, StateNormalizer
 
 N_STAGES = 5
 # raw rows: (context or running action sum, stage index, distance so far, applied BHF in kN)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from morl_control.analysis import (
+from morl_control.log.analysis import (
     AnalysisError,
     EpisodeTable,
     expectation_deviation,

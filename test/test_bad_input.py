@@ -20,10 +20,10 @@ from hypothesis import strategies as st
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from morl_control.checkpoint import CheckpointError, load_checkpoint, save_learner
-from morl_control.episode_log import EpisodeLogWriter, read_log
-from morl_control.messages import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, WEIGHTS
-from morl_control.ros_io import to_msg
+from morl_control.learning.checkpoint import CheckpointError, load_checkpoint, save_learner
+from morl_control.log.episode_log import EpisodeLogWriter, read_log
+from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, WEIGHTS
+from morl_interfaces.ros_io import to_msg
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE_SETTINGS = settings(max_examples=60, deadline=None,
@@ -62,7 +62,7 @@ def press_episode(process, episode: int, stages: int = 6):
 @pytest.fixture(scope="module")
 def agent(ros_context, tmp_path_factory):
     """An AgentNode (in this process) with 3 learned episodes and episode 3 in progress at stage 2."""
-    from morl_control.node import AgentNode
+    from morl_control.ros.agent_node import AgentNode
     from sim_node.process import DeepDrawingProcess
 
     tmp = tmp_path_factory.mktemp("agent")
@@ -249,7 +249,7 @@ def test_bad_commands_are_rejected_by_the_press(press, data):
 # ------------------------------------------------------------------------------------- checkpoints
 @pytest.fixture(scope="module")
 def checkpoint_bytes(tmp_path_factory) -> tuple[Path, bytes]:
-    from morl_control.nfq import LearnerConfig, MorlNfq
+    from morl_control.learning.nfq import LearnerConfig, MorlNfq
 
     learner = MorlNfq(LearnerConfig(hidden_layers=[[3]] * 5), seed=0)
     rng = np.random.default_rng(0)
@@ -312,7 +312,7 @@ def test_checkpoints_of_another_version_or_with_code_are_refused_without_running
 
 
 def test_agent_refuses_to_start_from_a_tampered_checkpoint_and_keeps_it(ros_context, checkpoint_bytes, tmp_path):
-    from morl_control.node import AgentNode
+    from morl_control.ros.agent_node import AgentNode
 
     _, original = checkpoint_bytes
     bad = bytearray(original)
@@ -340,8 +340,8 @@ YAML_TEXT = st.one_of(
 
 
 def config_loaders():
-    from morl_control.nfq import LearnerConfig
-    from morl_control.run import RunSchedule
+    from morl_control.learning.nfq import LearnerConfig
+    from morl_control.ros.run import RunSchedule
     from sim_node.process import ProcessConfig
 
     return {"learner": LearnerConfig.from_yaml, "process": ProcessConfig.from_yaml, "schedule": RunSchedule.from_yaml}
@@ -365,13 +365,13 @@ def test_malformed_yaml_configs_fail_with_a_named_error(tmp_path_factory, text, 
 def test_malformed_ros_parameter_file_stops_the_agent_with_a_message(tmp_path):
     params = tmp_path / "bad.yaml"
     params.write_text("/**:\n  ros__parameters:\n    retrain_every: [1, \n")
-    proc = subprocess.run([sys.executable, "-m", "morl_control.node", "--ros-args", "--params-file", str(params)],
+    proc = subprocess.run([sys.executable, "-m", "morl_control.ros.agent_node", "--ros-args", "--params-file", str(params)],
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert proc.returncode == 2, proc.stderr
     assert "Couldn't parse params file" in proc.stderr and "Traceback" not in proc.stderr
     for text, message in (('retrain_every: "abc"', "retrain_every"), ("retrain_evry: 3", "unknown agent parameters")):
         params.write_text(f"/**:\n  ros__parameters:\n    {text}\n")
-        proc = subprocess.run([sys.executable, "-m", "morl_control.node", "--ros-args", "--params-file", str(params),
+        proc = subprocess.run([sys.executable, "-m", "morl_control.ros.agent_node", "--ros-args", "--params-file", str(params),
                                "-p", "log_path:=''", "-p", "checkpoint_path:=''"],
                               capture_output=True, text=True, timeout=60, cwd=tmp_path)
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
@@ -380,7 +380,7 @@ def test_malformed_ros_parameter_file_stops_the_agent_with_a_message(tmp_path):
 # ------------------------------------------------------------------------------------- MCAP logs
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory) -> tuple[Path, list]:
-    from morl_control.episode_log import EpisodeRecord
+    from morl_control.log.episode_log import EpisodeRecord
 
     path = tmp_path_factory.mktemp("log") / "run.mcap"
     rng = np.random.default_rng(0)
@@ -398,7 +398,7 @@ def small_log(tmp_path_factory) -> tuple[Path, list]:
 @settings(max_examples=80, deadline=None)
 @given(st.data())
 def test_damaged_logs_are_read_as_far_as_they_are_intact(small_log, tmp_path_factory, data):
-    from morl_control.replay import main as replay_main
+    from morl_control.log.replay import main as replay_main
 
     path, originals = small_log
     content = bytearray(path.read_bytes())

@@ -55,7 +55,7 @@ def test_installed_nodes_start(workspace, name):
     assert run.returncode == 0, run.stderr
     assert f"usage: {name}" in run.stdout and "ROS parameters" in run.stdout
     # The installed copy is what runs, not the editable checkout.
-    module = {"agent": "morl_control.node", "press": "sim_node.node"}[name]
+    module = {"agent": "morl_control.ros.agent_node", "press": "sim_node.node"}[name]
     where = subprocess.run([sys.executable, "-c", f"import {module} as m; print(m.__file__)"], env=env, cwd=workspace,
                            capture_output=True, text=True, timeout=60)
     assert where.stdout.strip().startswith(str(workspace / "install")), where.stdout + where.stderr

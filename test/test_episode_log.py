@@ -13,8 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from morl_control import messages as m
-from morl_control.episode_log import (
+from morl_interfaces import topics as m
+from morl_control.log.episode_log import (
     BHF_LEVELS_KN,
     FLOAT64_MULTI_ARRAY_DEFINITION,
     SCHEMA_NAME,
@@ -242,8 +242,8 @@ def test_killed_writer_keeps_every_ended_episode(tmp_path):
         sys_path = {str(Path(__file__).parent)!r}
         import sys; sys.path.insert(0, sys_path)
         from test_episode_log import make_episode
-        from morl_control import messages as m
-        from morl_control.episode_log import EpisodeLogWriter
+        from morl_interfaces import topics as m
+        from morl_control.log.episode_log import EpisodeLogWriter
         rng = np.random.default_rng(0)
         log = EpisodeLogWriter({str(path)!r})
         for e in range(5):

@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from morl_control import evaluation
-from morl_control.evaluation import (OracleReference, dataset_expectation_deviation, evaluate_greedy,
+from morl_control.learning import evaluation
+from morl_control.learning.evaluation import (OracleReference, dataset_expectation_deviation, evaluate_greedy,
                                      expectation_deviation)
-from morl_control.nfq import BatchedMorlNfq, LearnerConfig, MorlNfq
-from morl_control.qfunction import LbfgsSettings
-from morl_control.scalarization import WeightsError, harmonic_mean
+from morl_control.learning.nfq import BatchedMorlNfq, LearnerConfig, MorlNfq
+from morl_control.learning.qfunction import LbfgsSettings
+from morl_interfaces.scalarization import WeightsError, harmonic_mean
 from synthetic_mdp import NORMALIZER, ConflictMdp, run_learner
 
 

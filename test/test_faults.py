@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 from std_msgs.msg import Float64MultiArray
 
-from morl_control.checkpoint import load_checkpoint
-from morl_control.episode_log import read_log
-from morl_control.messages import OBSERVATION
-from morl_control.ros_io import from_msg, qos_for
+from morl_control.learning.checkpoint import load_checkpoint
+from morl_control.log.episode_log import read_log
+from morl_interfaces.topics import OBSERVATION
+from morl_interfaces.ros_io import from_msg, qos_for
 from test_ros_system import Watcher, agent_command, press_command
 
 REPO = Path(__file__).resolve().parents[1]
@@ -184,7 +184,7 @@ def test_killed_writer_replay_recovers_complete_episodes_and_damaged_files_get_a
     for name, content in variants.items():
         (tmp_path / name).write_bytes(content)
     names = ["run.mcap", *variants]
-    replay = subprocess.run([sys.executable, "-m", "morl_control.replay", *names, "--no-figures"],
+    replay = subprocess.run([sys.executable, "-m", "morl_control.log.replay", *names, "--no-figures"],
                             cwd=tmp_path, capture_output=True, text=True, timeout=120)
     output = replay.stdout + replay.stderr
     assert "Traceback" not in output, output

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from morl_control.analysis import EpisodeTable, summaries_to_dict, task_summaries
-from morl_control.episode_log import (
+from morl_control.log.analysis import EpisodeTable, summaries_to_dict, task_summaries
+from morl_control.log.episode_log import (
     PART_METADATA,
     EpisodeLogWriter,
     LogError,
@@ -21,7 +21,7 @@ from morl_control.episode_log import (
     read_log,
     read_run,
 )
-from morl_control.replay import main as replay_main
+from morl_control.log.replay import main as replay_main
 from test_episode_log import assert_same_episode, make_episode
 
 WEIGHTS = [(9.0, 1.0)] * 25 + [(1.0, 9.0)] * 25 + [(5.0, 5.0)] * 20  # 70 episodes, 3 tasks
@@ -187,14 +187,14 @@ def test_agent_rotates_its_log_over_dds_and_every_episode_is_in_one_part(ros_nod
     single = read_log(tmp_path / "single.mcap")
     assert summaries_to_dict(task_summaries(EpisodeTable.from_log(merged), 10)) == \
         summaries_to_dict(task_summaries(EpisodeTable.from_log(single), 10))
-    from morl_control.checkpoint import load_checkpoint
+    from morl_control.learning.checkpoint import load_checkpoint
 
     _, extra = load_checkpoint(tmp_path / "agent.pt")
     assert Path(extra["log_path"]).name == "run.part003.mcap"
 
 
 def test_restart_after_a_kill_mid_part_recovers_the_open_parts_episodes(ros_node, spawn, tmp_path):
-    from morl_control.checkpoint import load_checkpoint
+    from morl_control.learning.checkpoint import load_checkpoint
     from test_faults import assert_memory_matches_logs
     from test_ros_system import Watcher, agent_command, press_command
 

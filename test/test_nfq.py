@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 import torch
 
-from morl_control.checkpoint import CheckpointError
-from morl_control.evaluation import expectation_deviation
-from morl_control.nfq import BatchedMorlNfq, ConfigError, EpisodeError, LearnerConfig, MorlNfq
-from morl_control.qfunction import LbfgsSettings
-from morl_control.scalarization import WeightsError, harmonic_mean
+from morl_control.learning.checkpoint import CheckpointError
+from morl_control.learning.evaluation import expectation_deviation
+from morl_control.learning.nfq import BatchedMorlNfq, ConfigError, EpisodeError, LearnerConfig, MorlNfq
+from morl_control.learning.qfunction import LbfgsSettings
+from morl_interfaces.scalarization import WeightsError, harmonic_mean
 from synthetic_mdp import NORMALIZER, ConflictMdp, MatchingMdp, run_learner
 
 SMALL = dict(hidden_layers=((5,), (10, 10), (20, 20), (20, 20), (20, 20)), lbfgs=LbfgsSettings(max_iter=60))
@@ -310,8 +310,8 @@ def test_config_defaults_file_unknown_and_bad_keys(tmp_path):
 
 
 def test_retraining_in_small_prediction_and_fit_groups_changes_nothing(monkeypatch):
-    import morl_control.nfq as nfq_module
-    import morl_control.qfunction as qfunction_module
+    import morl_control.learning.nfq as nfq_module
+    import morl_control.learning.qfunction as qfunction_module
 
     def trained(group_rows, group_samples):
         monkeypatch.setattr(nfq_module, "PREDICT_GROUP_ROWS", group_rows)

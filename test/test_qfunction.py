@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from morl_control.qfunction import (LbfgsSettings, MaskedMseEvaluator, NetworkSpec, fit_lbfgs_batched, forward,
+from morl_control.learning.qfunction import (LbfgsSettings, MaskedMseEvaluator, NetworkSpec, fit_lbfgs_batched, forward,
                                     init_parameters, masked_mse)
 
 SPEC = NetworkSpec(5, (20, 20), 2)

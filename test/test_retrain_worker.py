@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from morl_control.nfq import LearnerConfig, MorlNfq, fit_snapshot
-from morl_control.retrain_worker import RetrainWorker, RetrainWorkerError
+from morl_control.learning.nfq import LearnerConfig, MorlNfq, fit_snapshot
+from morl_control.learning.retrain_worker import RetrainWorker, RetrainWorkerError
 
 SMALL = {"retrain_every": 4, "hidden_layers": [[4], [4], [4], [4], [4]], "lbfgs": {"max_iter": 20}}
 

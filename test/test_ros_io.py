@@ -6,9 +6,9 @@ from hypothesis import given, strategies as st
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from morl_control.messages import (ACTIVE_WEIGHTS, ALL_TOPICS, BHF_COMMAND, EPISODE_RESULT, OBSERVATION,
+from morl_interfaces.topics import (ACTIVE_WEIGHTS, ALL_TOPICS, BHF_COMMAND, EPISODE_RESULT, OBSERVATION,
                                    STATUS, WEIGHTS, MessageError)
-from morl_control.ros_io import from_msg, qos_for, to_msg
+from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 
 
 @given(episode=st.integers(0, 10**9), stage=st.integers(0, 5),

@@ -7,9 +7,9 @@ import pytest
 from std_msgs.msg import Float64MultiArray
 
 from conftest import python_module_command, wait_for_publishers, wait_for_subscribers
-from morl_control.episode_log import read_log
-from morl_control.messages import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
-from morl_control.ros_io import from_msg, qos_for, to_msg
+from morl_control.log.episode_log import read_log
+from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
+from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -20,7 +20,7 @@ def agent_command(tmp_path: Path, *overrides: str, log: str = "run.mcap") -> lis
             "-p", "lbfgs.max_iter:=30"]
     for override in overrides:
         args += ["-p", override]
-    return python_module_command("morl_control.node", *args)
+    return python_module_command("morl_control.ros.agent_node", *args)
 
 
 def press_command(episodes: int, *overrides: str) -> list[str]:
@@ -103,7 +103,7 @@ def test_late_agent_gets_latched_weights_and_invalid_input_is_rejected(ros_node,
 
     bad = to_msg(WEIGHTS, {"w_infeed": -1.0, "w_thickness": 8.0})
     weights_pub.publish(bad)
-    from morl_control.messages import BHF_COMMAND
+    from morl_interfaces.topics import BHF_COMMAND
     command_pub = ros_node.create_publisher(Float64MultiArray, BHF_COMMAND.name, qos_for(BHF_COMMAND))
     wait_for_subscribers(ros_node, command_pub)
     command_pub.publish(to_msg(BHF_COMMAND, {"episode": 10**6, "stage": 0, "bhf_kN": 40.0}))
@@ -118,7 +118,7 @@ def test_late_agent_gets_latched_weights_and_invalid_input_is_rejected(ros_node,
 
 
 def test_press_rejects_off_grid_force_and_holds_safe_bhf_on_deadline_miss(ros_node, spawn):
-    from morl_control.messages import BHF_COMMAND, OBSERVATION
+    from morl_interfaces.topics import BHF_COMMAND, OBSERVATION
 
     observations = []
     ros_node.create_subscription(Float64MultiArray, OBSERVATION.name,
@@ -176,7 +176,7 @@ def test_press_on_the_fe_backend_serves_real_fe_episodes_and_fails_unsolved_ones
     import yaml
 
     from conftest import seed_fem_cache
-    from morl_control.messages import BHF_COMMAND, OBSERVATION
+    from morl_interfaces.topics import BHF_COMMAND, OBSERVATION
     from sim_node import fem
 
     _, row = seed_fem_cache(tmp_path / "cache", "const3_mu0.028")

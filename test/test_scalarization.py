@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from morl_control.scalarization import WeightsError, arithmetic_mean, harmonic_mean, validate_weights
+from morl_interfaces.scalarization import WeightsError, arithmetic_mean, harmonic_mean, validate_weights
 
 
 def test_harmonic_mean_known_values():

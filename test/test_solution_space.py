@@ -57,7 +57,7 @@ def test_harmonic_mean_edge_cases() -> None:
     assert harmonic_mean(np.array([0.0, 8.0]), (0, 10)) == pytest.approx(8.0)
     assert harmonic_mean(np.array([2.0, 8.0]), (1, 1)) == pytest.approx(2 / (1 / 2 + 1 / 8))
     for bad in [(-1, 11), (np.nan, 1), (0, 0), (1, 2, 3)]:
-        with pytest.raises(ValueError, match="weights"):
+        with pytest.raises(ValueError, match="weight"):
             harmonic_mean(np.array([1.0, 1.0]), bad)
 
 

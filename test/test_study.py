@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import yaml
 
-from morl_control import study
-from morl_control.scalarization import harmonic_mean
-from morl_control.study import StudyConfig, StudyConfigError, StudyError
+from morl_control.study import experiment as study
+from morl_interfaces.scalarization import harmonic_mean
+from morl_control.study.experiment import StudyConfig, StudyConfigError, StudyError
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = {
@@ -122,8 +122,8 @@ def test_epsilon_restarts_per_task_and_baseline_starts_each_task_from_scratch(ti
 
 
 def test_mcap_output_is_the_live_agent_format(tiny_run):
-    from morl_control.analysis import EpisodeTable
-    from morl_control.episode_log import read_log
+    from morl_control.log.analysis import EpisodeTable
+    from morl_control.log.episode_log import read_log
 
     contents = read_log(study.run_directory_paths(tiny_run, "off_policy", 2)["mcap"])
     assert contents.recovery.complete_episodes == 40
@@ -135,7 +135,7 @@ def test_mcap_output_is_the_live_agent_format(tiny_run):
 
 
 def test_tables_match_the_records(tiny_run, tmp_path):
-    from morl_control import study_figures
+    from morl_control.study import figures as study_figures
 
     run = study_figures.StudyRun.load(tiny_run)
     rows = study_figures.summary_rows(run)
@@ -168,7 +168,7 @@ def test_tables_match_the_records(tiny_run, tmp_path):
 
 
 def test_stratified_bootstrap_resamples_within_strata():
-    from morl_control.study_figures import iqm, stratified_bootstrap_ci
+    from morl_control.study.figures import iqm, stratified_bootstrap_ci
 
     low, high = stratified_bootstrap_ci([np.zeros(5), np.full(5, 10.0)], lambda x: x.mean(1))
     assert low == high == 5.0  # each stratum keeps its size: the pooled mean cannot move
@@ -285,7 +285,7 @@ def test_sigterm_stops_the_worker_processes(tmp_path):
     data["variants"] = {"off_policy": TINY["variants"]["off_policy"]}
     config_path = tmp_path / "long.yaml"
     config_path.write_text(yaml.safe_dump(data))
-    proc = subprocess.Popen([sys.executable, "-m", "morl_control.study", str(config_path), "--run-dir",
+    proc = subprocess.Popen([sys.executable, "-m", "morl_control.study.experiment", str(config_path), "--run-dir",
                              str(tmp_path / "run"), "--no-progress"], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:

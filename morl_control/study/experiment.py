@@ -4,7 +4,7 @@ One *experiment* is a sequence of tasks (objective weights, ``w_thickness`` draw
 ``w_infeed = 10 - w_thickness``), each of ``episodes_per_task`` episodes. Every variant (paper
 off-policy, paper on-policy, baseline, relabelled, weight-conditioned) runs the same sequences with
 the same friction and measurement-noise draws per episode (paired comparison). The experiments of
-one variant are trained together as one :class:`~morl_control.nfq.BatchedMorlNfq` (K learners in
+one variant are trained together as one :class:`~morl_control.learning.nfq.BatchedMorlNfq` (K learners in
 lockstep, each learner's result independent of the batch).
 
 Outputs under the run directory::
@@ -36,8 +36,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 import yaml
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-N_STAGES = 5
+REPO_ROOT = Path(__file__).resolve().parents[2]
+from morl_interfaces.facts import N_STAGES  # noqa: E402
 N_OBS = 4
 EXECUTORS = ("local", "ray")
 LEARNER_VARIANTS = ("morl", "baseline", "relabelled", "weight_conditioned")
@@ -109,7 +109,7 @@ class StudyConfig:
     REQUIRED = ("name", "seed", "experiments", "tasks_per_sequence", "episodes_per_task", "variants")
 
     def __post_init__(self) -> None:
-        from .nfq import ConfigError, LearnerConfig
+        from morl_control.learning.nfq import ConfigError, LearnerConfig
 
         ints = {"experiments": self.experiments, "tasks_per_sequence": self.tasks_per_sequence,
                 "episodes_per_task": self.episodes_per_task, "bin_size": self.bin_size,
@@ -238,7 +238,7 @@ class StudyConfig:
         raise StudyConfigError(f"no variant {name!r} in the study; variants: {[v.name for v in self.variants]}")
 
     def learner_config(self, variant: VariantSpec):
-        from .nfq import LearnerConfig
+        from morl_control.learning.nfq import LearnerConfig
 
         return LearnerConfig.from_dict({**self.learner, **variant.learner})
 
@@ -367,7 +367,7 @@ def _greedy_evaluation(learner, config: StudyConfig, experiments: Sequence[int],
     """Goal policy of each learner on ``eval_episodes`` fresh episodes, paired across variants."""
     from sim_node.process import DeepDrawingProcess, sample_friction
 
-    from .scalarization import harmonic_mean
+    from morl_interfaces.scalarization import harmonic_mean
 
     k, n = len(experiments), config.eval_episodes
     friction = np.zeros((k, n))
@@ -405,9 +405,9 @@ def run_unit(config_data: Mapping[str, Any], variant_name: str, experiments: Seq
 
     from sim_node.process import DeepDrawingProcess
 
-    from .evaluation import oracle_reference
-    from .nfq import BatchedMorlNfq, StateNormalizer
-    from .scalarization import harmonic_mean
+    from morl_control.learning.evaluation import oracle_reference
+    from morl_control.learning.nfq import BatchedMorlNfq, StateNormalizer
+    from morl_interfaces.scalarization import harmonic_mean
 
     config = StudyConfig.from_dict(config_data)
     variant = config.variant(variant_name)
@@ -511,7 +511,7 @@ def run_unit(config_data: Mapping[str, Any], variant_name: str, experiments: Seq
 def _write_mcap(path: Path, rec: _Recorder, j: int, weights: np.ndarray, friction: np.ndarray,
                 config: StudyConfig, variant: VariantSpec, experiment: int) -> None:
     """One experiment in the live agent's MCAP format (``morl-replay`` reads it)."""
-    from .episode_log import BHF_LEVELS_KN, EpisodeLogWriter, EpisodeRecord
+    from morl_control.log.episode_log import BHF_LEVELS_KN, EpisodeLogWriter, EpisodeRecord
 
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
@@ -792,7 +792,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"ran {summary['experiments_run']} experiments in {summary['wall_s']:.1f} s "
                   f"(already finished: {summary['experiments_skipped']}); records in {run_dir}")
         if args.results:
-            from .study_figures import write_results_page
+            from morl_control.study.figures import write_results_page
 
             command = "morl-study " + " ".join(argv if argv is not None else sys.argv[1:])
             page = write_results_page(run_dir, args.results, command=command)

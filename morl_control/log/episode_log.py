@@ -5,7 +5,7 @@ File layout (plain MCAP, readable by rosbag2, Foxglove, ``rosbags`` and ``mcap``
 
 - profile ``ros2``; one schema ``std_msgs/msg/Float64MultiArray`` (encoding ``ros2msg``, the full
   definition with its ``MultiArrayLayout`` / ``MultiArrayDimension`` sections as rosbag2 writes it);
-  one channel per topic of :data:`morl_control.messages.ALL_TOPICS`, message encoding ``cdr``,
+  one channel per topic of :data:`morl_interfaces.topics.ALL_TOPICS`, message encoding ``cdr``,
   channel metadata ``offered_qos_profiles`` (rosbag2's YAML form); ``log_time`` / ``publish_time`` in ns.
 - one zstd chunk per episode, with a CRC: :meth:`EpisodeLogWriter.end_episode` closes the chunk and
   flushes it to disk, so a crash loses at most the episode in progress, and a damaged chunk is
@@ -41,7 +41,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic  # the encoder mcap_ros2.writer.Writer itself uses
 from mcap_ros2.decoder import DecoderFactory
 
-from morl_control.messages import (
+from morl_interfaces.topics import (
     ACTIVE_WEIGHTS,
     ALL_TOPICS,
     BHF_COMMAND,
@@ -62,10 +62,9 @@ __all__ = [
     "PART_METADATA", "part_info", "part_path", "find_parts", "merge_logs", "read_run",
 ]
 
-N_STAGES = 5
-N_OBSERVATIONS = N_STAGES + 1
-BHF_LEVELS_KN = (20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 140.0)
-OBSERVATION_VALUE_FIELDS = ("punch_force_N", "blank_infeed_mm", "bh_offset_mm", "bhf_applied_kN")
+from morl_interfaces.facts import DEFAULT_BHF_LEVELS_KN as BHF_LEVELS_KN  # noqa: E402
+from morl_interfaces.facts import N_OBSERVATION_ROWS as N_OBSERVATIONS  # noqa: E402
+from morl_interfaces.facts import N_STAGES, OBSERVATION_VALUE_FIELDS  # noqa: E402
 
 SCHEMA_NAME = "std_msgs/msg/Float64MultiArray"
 _SEPARATOR = "=" * 80
@@ -348,7 +347,7 @@ class EpisodeLogWriter:
     """Writes one run to a ROS 2-profile MCAP file, one chunk per episode.
 
     ``write(spec, values, stamp_ns)`` logs one message (validated against ``spec``'s field convention:
-    a bad message raises :class:`~morl_control.messages.MessageError` and writes nothing);
+    a bad message raises :class:`~morl_interfaces.topics.MessageError` and writes nothing);
     ``end_episode()`` puts everything written so far on disk; ``close()`` finishes the file (summary,
     indexes, footer). Thread-safe. Use it as a context manager; it also closes at interpreter exit.
 

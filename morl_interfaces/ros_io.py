@@ -1,7 +1,7 @@
 """Conversion between ``std_msgs/msg/Float64MultiArray`` and the topic conventions of
-:mod:`morl_control.messages`, plus the QoS profile of every topic.
+:mod:`morl_interfaces.topics`, plus the QoS profile of every topic.
 
-This is the only module that knows how a :class:`~morl_control.messages.TopicSpec` maps onto a ROS
+This is the only module that knows how a :class:`~morl_interfaces.topics.TopicSpec` maps onto a ROS
 message; nodes and tools call :func:`to_msg` / :func:`from_msg` and :func:`qos_for`.
 """
 from __future__ import annotations
@@ -16,10 +16,10 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from morl_control.messages import ALL_TOPICS, MessageError, QosSpec, TopicSpec
-from morl_control.messages import LATCHED_QOS as LATCHED_SPEC
-from morl_control.messages import LATEST_QOS as LATEST_SPEC
-from morl_control.messages import STREAM_QOS as STREAM_SPEC
+from morl_interfaces.topics import ALL_TOPICS, MessageError, QosSpec, TopicSpec
+from morl_interfaces.topics import LATCHED_QOS as LATCHED_SPEC
+from morl_interfaces.topics import LATEST_QOS as LATEST_SPEC
+from morl_interfaces.topics import STREAM_QOS as STREAM_SPEC
 
 _HISTORY = {"keep_last": HistoryPolicy.KEEP_LAST, "keep_all": HistoryPolicy.KEEP_ALL}
 _RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
@@ -27,7 +27,7 @@ _DURABILITY = {"volatile": DurabilityPolicy.VOLATILE, "transient_local": Durabil
 
 
 def qos_profile(qos: QosSpec) -> QoSProfile:
-    """The rclpy profile of a :class:`~morl_control.messages.QosSpec`."""
+    """The rclpy profile of a :class:`~morl_interfaces.topics.QosSpec`."""
     return QoSProfile(history=_HISTORY[qos.history], depth=qos.depth,
                       reliability=_RELIABILITY[qos.reliability], durability=_DURABILITY[qos.durability])
 

@@ -110,7 +110,7 @@ def load_learner(path: str | Path, as_class: type | None = None):
 
 def load_checkpoint(path: str | Path, as_class: type | None = None) -> tuple[Any, dict[str, Any]]:
     """``(learner, extra)`` of the checkpoint at ``path`` (see :func:`load_learner`, :func:`save_learner`)."""
-    from .nfq import N_OBJECTIVES, N_OBSERVATIONS, N_STAGES, BatchedMorlNfq, LearnerConfig, MorlNfq, StageModels, \
+    from morl_control.learning.nfq import N_OBJECTIVES, N_OBSERVATIONS, N_STAGES, BatchedMorlNfq, LearnerConfig, MorlNfq, StageModels, \
         StateNormalizer
 
     path = Path(path)

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from .nfq import N_ACTIONS, N_STAGES, BatchedMorlNfq
-from .scalarization import harmonic_mean, scalarization, validate_weights
+from morl_control.learning.nfq import N_ACTIONS, N_STAGES, BatchedMorlNfq
+from morl_interfaces.scalarization import harmonic_mean, scalarization, validate_weights
 
 
 @dataclass(frozen=True)

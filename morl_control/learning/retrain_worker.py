@@ -17,7 +17,7 @@ import traceback
 from multiprocessing.connection import Connection
 from typing import Any
 
-from .nfq import RetrainResult, RetrainSnapshot, fit_snapshot
+from morl_control.learning.nfq import RetrainResult, RetrainSnapshot, fit_snapshot
 
 START_METHOD = "spawn"
 # The worker yields the CPU to the agent's decisions: on a loaded machine the scheduler then runs the

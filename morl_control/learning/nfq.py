@@ -26,18 +26,19 @@ import numpy as np
 import torch
 import yaml
 
-from .policy import ExplorationSchedule, argmax_ties, epsilon_greedy
-from .qfunction import DTYPE, LbfgsSettings, NetworkSpec, fit_lbfgs_batched, forward, init_parameters
-from .scalarization import WeightsError, scalarization, validate_weights
+from morl_control.learning.policy import ExplorationSchedule, argmax_ties, epsilon_greedy
+from morl_control.learning.qfunction import DTYPE, LbfgsSettings, NetworkSpec, fit_lbfgs_batched, forward, init_parameters
+from morl_interfaces.scalarization import WeightsError, scalarization, validate_weights
 
-N_STAGES = 5
-N_ACTIONS = 7
-N_OBSERVATIONS = 4
-N_OBJECTIVES = 2
-BHF_LEVELS_KN = np.arange(1, N_ACTIONS + 1) * 20.0  # action a <-> (a + 1) * 20 kN
-BHF_SCALE_KN = 140.0
+from morl_interfaces.facts import DEFAULT_BHF_LEVELS_KN, N_ACTIONS, N_OBJECTIVES, N_STAGES
+from morl_interfaces.facts import N_OBSERVATION_VALUES as N_OBSERVATIONS
+
+# The network's action input: the default level of each action index over the largest one. It encodes
+# the index only; a press with other levels maps the same indices onto its own forces.
+ACTION_FEATURE_KN = np.asarray(DEFAULT_BHF_LEVELS_KN, dtype=float)
+BHF_SCALE_KN = float(max(DEFAULT_BHF_LEVELS_KN))
 VARIANTS = ("morl", "baseline", "relabelled", "weight_conditioned")
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[1] / "config" / "learner.yaml"
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "learner.yaml"
 PREDICT_GROUP_ROWS = 1 << 16  # network input rows evaluated at once when predicting (memory bound)
 
 
@@ -473,7 +474,7 @@ class BatchedMorlNfq:
 
     def _inputs(self, states: np.ndarray, actions: np.ndarray, weights: np.ndarray | None) -> torch.Tensor:
         """Network inputs (..., n_inputs) from normalized states (..., 4), actions (...), weights (..., 2)."""
-        parts = [states, (BHF_LEVELS_KN[actions] / BHF_SCALE_KN)[..., None]]
+        parts = [states, (ACTION_FEATURE_KN[actions] / BHF_SCALE_KN)[..., None]]
         if self.config.variant == "weight_conditioned":
             parts.append(weights / weights.sum(-1, keepdims=True))
         return torch.as_tensor(np.concatenate(parts, axis=-1), dtype=DTYPE)
@@ -682,15 +683,15 @@ class BatchedMorlNfq:
     # -- checkpoints ----------------------------------------------------------------------------
 
     def save(self, path: str | Path) -> None:
-        """Write the whole learner state to one file (see ``morl_control.checkpoint``)."""
-        from .checkpoint import save_learner
+        """Write the whole learner state to one file (see ``morl_control.learning.checkpoint``)."""
+        from morl_control.learning.checkpoint import save_learner
 
         save_learner(self, path)
 
     @classmethod
     def load(cls, path: str | Path) -> "BatchedMorlNfq":
         """A learner that continues exactly as the saved one would have."""
-        from .checkpoint import load_learner
+        from morl_control.learning.checkpoint import load_learner
 
         return load_learner(path, as_class=cls)
 

@@ -24,9 +24,9 @@ from typing import Any, Sequence
 
 import yaml
 
-from morl_control.messages import ACTIVE_WEIGHTS, EPISODE_RESULT, OBSERVATION, STATUS, WEIGHTS, MessageError
+from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, OBSERVATION, STATUS, WEIGHTS, MessageError
 
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 
 
 class ScheduleError(ValueError):
@@ -78,7 +78,7 @@ class RunSchedule:
             if not isinstance(entry, dict) or set(entry) != {"w_infeed", "w_thickness", "episodes"}:
                 raise ScheduleError(f"{path}: task {index} must have exactly w_infeed, w_thickness, episodes; "
                                     f"got {entry!r}")
-            from morl_control.reconfigure import check_weights
+            from morl_interfaces.scalarization import check_weights
 
             try:
                 weights = check_weights(entry["w_infeed"], entry["w_thickness"])
@@ -147,7 +147,7 @@ class Launcher:
 
     def start_nodes(self) -> None:
         first = self.schedule.tasks[0]
-        agent = node_command("morl_control.node", self.schedule.agent_params, {
+        agent = node_command("morl_control.ros.agent_node", self.schedule.agent_params, {
             "w_infeed": first.w_infeed, "w_thickness": first.w_thickness, "seed": self.schedule.seed,
             "log_path": self.log_path, "checkpoint_path": self.out_dir / "agent_checkpoint.pt",
             "stats_path": self.out_dir / "agent_stats.json"})
@@ -180,7 +180,7 @@ class Launcher:
         from std_msgs.msg import Float64MultiArray
         from tqdm import tqdm
 
-        from morl_control.ros_io import from_msg, qos_for, to_msg
+        from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node("morl_run")
@@ -297,7 +297,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     status = Launcher(schedule, out_dir).run(args.timeout)
     log_path = out_dir / "run.mcap"
     if status == 0 and not args.no_replay:
-        replay = subprocess.run([sys.executable, "-m", "morl_control.replay", str(log_path),
+        replay = subprocess.run([sys.executable, "-m", "morl_control.log.replay", str(log_path),
                                  "--out", str(out_dir / "figures")])
         status = replay.returncode
     print(f"morl-run: log {log_path}, node logs {out_dir}/press.log, {out_dir}/agent.log")

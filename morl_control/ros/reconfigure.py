@@ -14,32 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
-from morl_control.messages import ACTIVE_WEIGHTS, WEIGHTS, MessageError
-
-
-MAX_WEIGHT = 1e6
-"""Largest accepted weight: the paper's are 1..9; far larger ones overflow the scalarization sums."""
-
-
-def check_weights(w_infeed: float, w_thickness: float) -> np.ndarray:
-    """The weight vector ``(w_infeed, w_thickness)``; raises ValueError naming what is wrong."""
-    values = np.array([w_infeed, w_thickness], dtype=float)
-    for label, value in zip(WEIGHTS.fields, values):
-        if not math.isfinite(value):
-            raise ValueError(f"weight {label} is not finite ({value})")
-        if value < 0:
-            raise ValueError(f"weight {label} is negative ({value})")
-        if value > MAX_WEIGHT:
-            raise ValueError(f"weight {label} = {value:g} is larger than {MAX_WEIGHT:g}")
-    if not np.any(values > 0):
-        raise ValueError("weights are all zero")
-    return values
-
-
-def same_preference(a: Sequence[float], b: Sequence[float], rtol: float = 1e-9) -> bool:
-    """True when two weight vectors express the same preference (equal after normalizing to sum 1)."""
-    a_arr, b_arr = np.asarray(a, float), np.asarray(b, float)
-    return bool(np.allclose(a_arr / a_arr.sum(), b_arr / b_arr.sum(), rtol=rtol, atol=1e-12))
+from morl_interfaces.scalarization import check_weights, same_preference
+from morl_interfaces.topics import ACTIVE_WEIGHTS, WEIGHTS, MessageError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,7 +33,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import rclpy
     from rclpy.utilities import remove_ros_args
 
-    from morl_control.ros_io import from_msg, qos_for, to_msg
+    from morl_interfaces.ros_io import from_msg, qos_for, to_msg
     from std_msgs.msg import Float64MultiArray
 
     argv = list(sys.argv if argv is None else ["reconfigure", *argv])

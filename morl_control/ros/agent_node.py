@@ -1,11 +1,11 @@
 """AgentNode (entry point ``agent``): the MORL-NFQ controller on ROS 2.
 
-Acts epsilon-greedy on every ``press/observation`` with :class:`morl_control.nfq.MorlNfq` (the one
+Acts epsilon-greedy on every ``press/observation`` with :class:`morl_control.learning.nfq.MorlNfq` (the one
 learner implementation), publishes ``press/bhf_command``, stores each finished episode, retrains in a
 background thread every ``retrain_period`` episodes (decisions keep using the previous models until the
 new ones are swapped in whole, at an episode boundary), takes new weights from ``morl/weights`` at the
 next episode boundary (republished on ``morl/active_weights``), logs every message of every episode to
-one MCAP file (:class:`morl_control.episode_log.EpisodeLogWriter`; with ``log_rotate_episodes`` a
+one MCAP file (:class:`morl_control.log.episode_log.EpisodeLogWriter`; with ``log_rotate_episodes`` a
 new part file every that many episodes, so the writer's index stays bounded), checkpoints every
 ``checkpoint_period`` episodes and on shutdown, and resumes from a checkpoint.
 
@@ -31,13 +31,13 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from morl_control.messages import (ACTIVE_WEIGHTS, BHF_COMMAND, EPISODE_RESULT, OBSERVATION, Q_ESTIMATE,
+from morl_interfaces.topics import (ACTIVE_WEIGHTS, BHF_COMMAND, EPISODE_RESULT, OBSERVATION, Q_ESTIMATE,
                                    RETRAIN_EVENT, STATUS, WEIGHTS, MessageError)
-from morl_control.reconfigure import check_weights
-from morl_control.ros_io import from_msg, init_node_process, qos_for, to_msg
+from morl_interfaces.scalarization import check_weights
+from morl_interfaces.ros_io import from_msg, init_node_process, qos_for, to_msg
 
 if TYPE_CHECKING:  # torch is imported lazily (``agent --help`` stays fast)
-    from morl_control.retrain_worker import RetrainWorker
+    from morl_control.learning.retrain_worker import RetrainWorker
 
 N_STAGES = 5
 MAX_AWAITING_RESULT = 4  # finished episodes kept while their result may still be in flight
@@ -46,7 +46,7 @@ LATENCY_HISTORY = 100_000  # decisions kept for the run's percentiles (bounded m
 LATENCY_WINDOW_EPISODES = 100  # one p50/p99 entry per this many learned episodes
 LATENCY_WINDOWS_KEPT = 10_000
 
-# Learner settings: one declared ROS parameter per scalar field of morl_control.nfq.LearnerConfig
+# Learner settings: one declared ROS parameter per scalar field of morl_control.learning.nfq.LearnerConfig
 # (same name, same default), plus hidden_stage_<t> for its hidden_layers and lbfgs.<field>.
 LEARNER_PARAMETER_DOCS = {
     "variant": "morl (the paper's vector Q) | baseline (scalar NFQ, D reset per task) | relabelled | "
@@ -85,7 +85,7 @@ def learner_parameters() -> dict[str, tuple[Any, str]]:
     """(default, description) of every learner parameter, read off LearnerConfig's defaults."""
     from dataclasses import asdict
 
-    from morl_control.nfq import LearnerConfig
+    from morl_control.learning.nfq import LearnerConfig
 
     defaults = LearnerConfig().to_dict()
     out: dict[str, tuple[Any, str]] = {}
@@ -221,7 +221,7 @@ class AgentNode(Node):
         super().__init__(node_name, **kwargs)
         import torch
 
-        from morl_control.nfq import LearnerConfig, MorlNfq
+        from morl_control.learning.nfq import LearnerConfig, MorlNfq
 
         learner_params = learner_parameters()
         for name, (default, desc) in {**learner_params, **AGENT_PARAMETERS}.items():
@@ -264,7 +264,7 @@ class AgentNode(Node):
         self.checkpoint = checkpoint
         replay_from: Path | None = None
         if checkpoint is not None and self.values["resume"] and checkpoint.exists():
-            from morl_control.checkpoint import load_checkpoint
+            from morl_control.learning.checkpoint import load_checkpoint
 
             self.learner, extra = load_checkpoint(checkpoint, as_class=MorlNfq)
             self.last_learned_episode = int(extra.get("last_learned_episode", self.learner.episode_count - 1))
@@ -295,7 +295,7 @@ class AgentNode(Node):
         self.create_timer(0.25, self._check_timeouts)
         if self.values["background_retrain"] and self.values["retrain_mode"] == "process":
             # Started once, last (nothing after it raises), and warm before the first retrain is due.
-            from morl_control.retrain_worker import RetrainWorker
+            from morl_control.learning.retrain_worker import RetrainWorker
 
             self.retrain_worker = RetrainWorker()
         if retrain_due:
@@ -322,7 +322,7 @@ class AgentNode(Node):
     def _open_log(self):
         if not self.values["log_path"]:
             return None
-        from morl_control.episode_log import EpisodeLogWriter
+        from morl_control.log.episode_log import EpisodeLogWriter
 
         path = Path(str(self.values["log_path"]).replace("{stamp}", time.strftime("%Y%m%d-%H%M%S")))
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -342,7 +342,7 @@ class AgentNode(Node):
         return self._log_writer(path, {"run": path.name, "part_index": 0})
 
     def _log_writer(self, path: Path, part: Mapping[str, Any]):
-        from morl_control.episode_log import PART_METADATA, EpisodeLogWriter
+        from morl_control.log.episode_log import PART_METADATA, EpisodeLogWriter
 
         return EpisodeLogWriter(path, metadata={"agent": dict(self.values), "learner": self.learner_config.to_dict(),
                                                 PART_METADATA: dict(part)},
@@ -366,7 +366,7 @@ class AgentNode(Node):
         """Finish the current log part, open the next (``<stem>.partNNN.mcap``, never overwriting),
         re-log the weights in force from ``next_episode`` there (the part reads on its own; not a new
         task) and checkpoint, so that a restart recovers from the open part."""
-        from morl_control.episode_log import ROTATION_METADATA, LogError, part_path
+        from morl_control.log.episode_log import ROTATION_METADATA, LogError, part_path
 
         old = self.log
         index = self.log_part_index + 1
@@ -399,7 +399,7 @@ class AgentNode(Node):
     def _recover_from_log(self, log_path: Path) -> bool:
         """Learn the episodes that the previous run completed after its last checkpoint (they are in
         its log), and mark the ones it left unfinished as discarded. True when a retrain is due."""
-        from morl_control.episode_log import LogError, read_log
+        from morl_control.log.episode_log import LogError, read_log
 
         try:
             contents = read_log(log_path)
@@ -744,7 +744,7 @@ class AgentNode(Node):
         """At an episode boundary: install a finished background retrain's models (and, from the worker
         process, its advanced training random streams). A failed retrain leaves the old models."""
         if self.retrain_worker is not None and self.retrain_worker.busy:
-            from morl_control.retrain_worker import RetrainWorkerError
+            from morl_control.learning.retrain_worker import RetrainWorkerError
 
             try:
                 result = self.retrain_worker.poll(wait_s)
@@ -789,7 +789,7 @@ class AgentNode(Node):
         and this run's log (episodes learned after this checkpoint are recovered from it)."""
         if self.checkpoint is None:
             return
-        from morl_control.checkpoint import save_learner
+        from morl_control.learning.checkpoint import save_learner
 
         extra = {"last_learned_episode": int(self.last_learned_episode),
                  "log_path": str(self.log.path.resolve()) if self.log is not None else "",

@@ -1,0 +1,1 @@
+"""The ROS 2 adapters: the agent node, the reconfiguration and run tools."""

@@ -1,0 +1,1 @@
+"""The paper's study: experiment definition, batched runs, records and figures."""
