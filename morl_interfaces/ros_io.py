@@ -34,7 +34,7 @@ def qos_profile(qos: QosSpec) -> QoSProfile:
 
 STREAM_QOS = qos_profile(STREAM_SPEC)
 LATCHED_QOS = qos_profile(LATCHED_SPEC)
-STATUS_QOS = qos_profile(LATEST_SPEC)
+STATUS_QOS = qos_profile(LATCHED_SPEC)
 TOPIC_QOS: dict[str, QoSProfile] = {name: qos_profile(spec.qos) for name, spec in ALL_TOPICS.items()}
 
 

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
+from morl_interfaces.facts import OBSERVATION_VALUE_FIELDS, REWARD_FIELDS, WEIGHT_FIELDS
+
 
 class MessageError(ValueError):
     """A message that does not follow its topic's field convention."""
@@ -40,6 +42,10 @@ class TopicSpec:
     fields: tuple[str, ...]
     integer_fields: tuple[str, ...] = ()
     qos: QosSpec = STREAM_QOS
+    optional_fields: tuple[str, ...] = ()
+    """Fields a message may carry beside ``fields`` (all of them or none), e.g. a signature."""
+    positional: bool = False
+    """Accept a message without a layout whose data are ``fields`` in order (what a person types)."""
 
     def encode(self, values: Mapping[str, float]) -> tuple[list[str], list[float]]:
         """Labels and data for this topic, in the canonical field order."""
@@ -52,10 +58,18 @@ class TopicSpec:
     def decode(self, labels: Sequence[str], data: Sequence[float]) -> dict[str, float]:
         """Validated field dict; raises MessageError naming what is wrong."""
         labels = list(labels)
+        if not labels and self.positional and len(data) == len(self.fields):
+            labels = list(self.fields)
         if len(labels) != len(data):
-            raise MessageError(f"{self.name}: {len(labels)} labels but {len(data)} values")
-        if sorted(labels) != sorted(self.fields) or len(set(labels)) != len(labels):
-            raise MessageError(f"{self.name}: labels {labels}, expected {list(self.fields)}")
+            hint = (f"; send {{data: [{', '.join(self.fields)}]}} without a layout, or one label per value"
+                    if self.positional else f"; label each value: {list(self.fields)}")
+            raise MessageError(f"{self.name}: {len(labels)} labels but {len(data)} values{hint}")
+        accepted = [sorted(self.fields)]
+        if self.optional_fields:
+            accepted.append(sorted(self.fields + self.optional_fields))
+        if sorted(labels) not in accepted or len(set(labels)) != len(labels):
+            expected = list(self.fields) + ([f"optionally {list(self.optional_fields)}"] if self.optional_fields else [])
+            raise MessageError(f"{self.name}: labels {labels}, expected {expected}")
         out: dict[str, float] = {}
         for label, value in zip(labels, data):
             value = float(value)
@@ -71,7 +85,7 @@ class TopicSpec:
 
 OBSERVATION = TopicSpec(
     "press/observation",
-    ("episode", "stage", "punch_force_N", "blank_infeed_mm", "bh_offset_mm", "bhf_applied_kN"),
+    ("episode", "stage", *OBSERVATION_VALUE_FIELDS),
     integer_fields=("episode", "stage"),
 )
 """``stage`` k in 0..5 is the observation *before* control stage k (k = 5: after the last stage).
@@ -83,25 +97,39 @@ BHF_COMMAND = TopicSpec(
 
 EPISODE_RESULT = TopicSpec(
     "press/episode_result",
-    ("episode", "reward_infeed", "reward_thickness", "failed", "deadline_missed",
+    ("episode", *REWARD_FIELDS, "failed", "deadline_missed",
      "sim_friction", "sim_rim_draw_in_mm", "sim_min_thickness_mm"),
     integer_fields=("episode", "failed", "deadline_missed"),
 )
 
-WEIGHTS = TopicSpec("morl/weights", ("w_infeed", "w_thickness"), qos=LATCHED_QOS)
+SIGNATURE_FIELDS = ("sequence", "stamp_ms", *(f"mac_{i}" for i in range(8)))
+"""A signed ``morl/weights`` message also carries these (``morl_interfaces.signing``): a sequence number
+that grows with every message of a sender, the send time in ms since the epoch, and the HMAC-SHA256
+over the weights, sequence and time, as eight 32-bit unsigned integers."""
+
+WEIGHTS = TopicSpec("morl/weights", WEIGHT_FIELDS, integer_fields=SIGNATURE_FIELDS, qos=LATCHED_QOS,
+                    optional_fields=SIGNATURE_FIELDS, positional=True)
 
 ACTIVE_WEIGHTS = TopicSpec(
-    "morl/active_weights", ("w_infeed", "w_thickness", "effective_episode"), integer_fields=("effective_episode",),
+    "morl/active_weights", (*WEIGHT_FIELDS, "effective_episode"), integer_fields=("effective_episode",),
     qos=LATCHED_QOS,
 )
 
 STATUS = TopicSpec(
     "morl/status",
     ("episode_count", "epsilon", "sample_episodes", "retrain_count", "last_retrain_end_s",
-     "last_retrain_duration_s"),
-    integer_fields=("episode_count", "sample_episodes", "retrain_count"),
-    qos=LATEST_QOS,
+     "last_retrain_duration_s", "next_episode", "log_degraded", "unlogged_episodes"),
+    integer_fields=("episode_count", "sample_episodes", "retrain_count", "next_episode", "log_degraded",
+                    "unlogged_episodes"),
+    qos=LATCHED_QOS,
 )
+"""Latched: a press that starts later reads ``next_episode`` (the first id the agent has not seen) and
+continues from there. ``log_degraded`` = 1 while the log cannot be written (the agent's log says why);
+``unlogged_episodes`` counts the episodes learned in such gaps."""
+
+PRESS_DESCRIPTION = "press/description"
+"""Latched ``std_msgs/msg/String``: JSON ``{"bhf_levels_kN": [...], "n_stages": 5, "node": "/press"}``, what
+the press offers; an agent with other levels refuses it in one line naming both sets."""
 
 Q_ESTIMATE = TopicSpec(
     "morl/q_estimate",
