@@ -1,0 +1,335 @@
+"""Write docs/benchmarks.md from bench/results/*.json: every figure, and the machine it was measured on.
+
+    python bench/report.py                      # bench/results -> docs/benchmarks.md
+    python bench/report.py --check              # exit 1 when docs/benchmarks.md is out of date
+    python bench/report.py --results DIR --out FILE
+
+Every JSON in the results folder gets a row in the index table and a section with all its figures
+(numbers, strings and short lists; long series are counted, not printed). A JSON without a
+``"machine"`` entry (``bench/machine.py`` writes one) is listed as "machine not recorded", with
+whatever machine facts it does hold (core count, torch version, load). The output depends on the
+JSON files only, so ``--check`` can tell whether the page matches them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_RESULTS = ROOT / "bench" / "results"
+DEFAULT_OUT = ROOT / "docs" / "benchmarks.md"
+NOT_RECORDED = "machine not recorded"
+MAX_LIST = 12  # longer lists are series (per-window samples): counted, not printed
+# Top-level keys that describe the machine when a JSON has no "machine" entry.
+MACHINE_HINTS = ("cpu_count", "torch", "niceness", "load_average_1min")
+
+
+def _get(path: str) -> Callable[[dict], Any]:
+    def pick(data: dict) -> Any:
+        node: Any = data
+        for part in path.split("."):
+            if not isinstance(node, dict) or part not in node:
+                return None
+            node = node[part]
+        return node
+
+    return pick
+
+
+def _row_where(list_key: str, match: dict[str, Any], path: str) -> Callable[[dict], Any]:
+    def pick(data: dict) -> Any:
+        for row in data.get(list_key) or []:
+            if isinstance(row, dict) and all(row.get(k) == v for k, v in match.items()):
+                return _get(path)(row)
+        return None
+
+    return pick
+
+
+# The figures the README's summary quotes, by results file: (label, how to read it, unit).
+HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
+    "sim": [
+        ("simulator, episode-stages per wall second, batch 10,000", _get("episode_stages_per_s_batch_10000"), ""),
+        ("simulator, episode-stages per CPU second, batch 10,000", _get("episode_stages_per_cpu_s_batch_10000"), ""),
+        ("full enumeration, 7^5 schedules x 10 friction levels", _get("full_enumeration_s"), "s"),
+    ],
+    "learner": [
+        ("retraining the 5 networks, |D| = 250 episodes (median)", _get("retrain_time.250.median_s"), "s"),
+        ("retraining the 5 networks, |D| = 1000 episodes (median)", _get("retrain_time.1000.median_s"), "s"),
+        ("retraining the 5 networks, |D| = 4000 episodes (median)", _get("retrain_time.4000.median_s"), "s"),
+        (
+            "off-policy greedy H after 1000 episodes / clairvoyant oracle, w = (5, 5)",
+            _get("quality.variants.morl_off_policy.oracle_fraction_mean"),
+            "",
+        ),
+        (
+            "on-policy greedy H after 1000 episodes / clairvoyant oracle, w = (5, 5)",
+            _get("quality.variants.morl_on_policy.oracle_fraction_mean"),
+            "",
+        ),
+    ],
+    "study": [
+        ("batched L-BFGS against the autograd fit, K = 32, N = 1000", _get("training_K32_N1000.speedup"), "x"),
+        ("batched L-BFGS, executed share of 1-thread matmul FLOP/s", _get("training_fraction_of_matmul_1_thread"), ""),
+        (
+            "batched vs one by one, K = 32, N = 100",
+            _row_where("batched_vs_one_by_one", {"K": 32, "N": 100}, "new.speedup"),
+            "x",
+        ),
+        (
+            "batched vs one by one, K = 32, N = 1000",
+            _row_where("batched_vs_one_by_one", {"K": 32, "N": 1000}, "new.speedup"),
+            "x",
+        ),
+        ("study, quick preset (30 experiments, 5 variants), 2 workers", _get("quick_preset.wall_s_measured"), "s"),
+        (
+            "study with all 5 variants x 100 experiments, estimated (balanced, slice-calibrated)",
+            _get("full_study_slice_calibrated_balanced_h"),
+            "h",
+        ),
+    ],
+    "ros_latency": [
+        (
+            "decision latency over DDS, p50, idle (thread retrain)",
+            _get("thread.decision_latency_idle_ms.p50_ms_median"),
+            "ms",
+        ),
+        (
+            "decision latency over DDS, p99, idle (thread retrain)",
+            _get("thread.decision_latency_idle_ms.p99_ms_median"),
+            "ms",
+        ),
+        (
+            "decision latency over DDS, p99, while retraining (thread)",
+            _get("thread.decision_latency_retraining_ms.p99_ms_median"),
+            "ms",
+        ),
+        (
+            "decision latency over DDS, p99, while retraining (worker process)",
+            _get("process.decision_latency_retraining_ms.p99_ms_median"),
+            "ms",
+        ),
+        ("end to end over DDS (thread retrain)", _get("thread.episodes_per_s"), "episodes/s"),
+        ("MCAP log per episode", _get("thread.mcap_bytes_per_episode"), "bytes"),
+    ],
+    "soak": [
+        ("soak: episodes complete in the log", _get("log.complete_episodes"), ""),
+        ("soak: episodes discarded", _get("log.discarded"), ""),
+        (
+            "soak: agent RSS growth per episode (episode 500 to the end)",
+            _get("memory.growth_bytes_per_episode"),
+            "bytes",
+        ),
+        ("soak: open file descriptors after warm-up, max", _get("fds.max_after_warm"), ""),
+        ("soak: decision p99, no retrain running", _get("latency_p99_ms.run_p99_idle"), "ms"),
+        ("soak: decision p99, retrain running", _get("latency_p99_ms.run_p99_retraining"), "ms"),
+    ],
+    "burst": [
+        ("burst: weights messages sent", _get("messages_sent"), ""),
+        ("burst: last weights confirmed after the burst", _get("confirmation_after_burst_s"), "s"),
+        ("burst: decision p99", _get("decision_p99_ms"), "ms"),
+    ],
+    "episode_log": [
+        ("MCAP, chunk per episode, zstd", _get("chunk_per_episode_zstd_fsync.bytes_per_episode"), "bytes/episode"),
+        ("MCAP write with fsync", _get("chunk_per_episode_zstd_fsync.write_ms_per_episode"), "ms/episode"),
+        ("MCAP write without fsync", _get("chunk_per_episode_zstd.write_ms_per_episode"), "ms/episode"),
+    ],
+    "log_rotation": [
+        ("MCAP writer memory per episode, one file", _get("one_file.writer_bytes_per_episode"), "bytes"),
+        (
+            "MCAP writer memory per episode, a new part every 500",
+            _get("rotate_every_500.writer_bytes_per_episode"),
+            "bytes",
+        ),
+    ],
+    "fem": [
+        ("CalculiX full run (5 stages, 25 mm), mean", _get("fe_full_run_wall_s_mean"), "s"),
+        ("CalculiX full run, max", _get("fe_full_run_wall_s_max"), "s"),
+        ("CalculiX first episode on the FE backend, in full runs", _get("first_episode_cost_in_full_runs"), ""),
+        ("CalculiX time / fast model time, same runs", _get("fe_over_fast_time_ratio"), "x"),
+    ],
+}
+
+
+def format_value(value: Any) -> str:
+    """A figure as the page prints it: 4 significant digits, thousands separated from 10,000 on."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return f"{value:,}" if abs(value) >= 10_000 else str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return str(value)
+        if value == int(value) and abs(value) < 10_000:
+            return str(int(value))
+        if abs(value) >= 10_000:
+            return f"{value:,.0f}"
+        if abs(value) >= 1e-3:
+            return f"{value:.4g}"
+        return f"{value:.3g}"
+    if value is None:
+        return "null"
+    if isinstance(value, list):
+        return "[" + ", ".join(format_value(v) for v in value) + "]"
+    return str(value).replace("|", "\\|").replace("\n", " ")  # one table cell
+
+
+def flatten(node: Any, prefix: str = "") -> list[tuple[str, str]]:
+    """(dotted key, printed value) for every figure under ``node``; long series are counted."""
+    if isinstance(node, dict):
+        rows: list[tuple[str, str]] = []
+        for key, value in node.items():
+            rows += flatten(value, f"{prefix}.{key}" if prefix else str(key))
+        return rows
+    if isinstance(node, list):
+        if len(node) > MAX_LIST:
+            return [(prefix, f"a series of {len(node)} entries (in the JSON)")]
+        if any(isinstance(v, (dict, list)) for v in node):
+            rows = []
+            for i, value in enumerate(node):
+                rows += flatten(value, f"{prefix}[{i}]")
+            return rows
+    return [(prefix, format_value(node))]
+
+
+def describe_machine(data: Any) -> str:
+    """Where a results file was measured, from its ``"machine"`` entry (or the facts it holds)."""
+    machine = data.get("machine") if isinstance(data, dict) else None
+    if isinstance(machine, dict):
+        parts = [str(machine.get("cpu_model", "unknown CPU"))]
+        if machine.get("cpu_count") is not None:
+            cores = f"{machine['cpu_count']} cores"
+            usable = machine.get("usable_cpus")
+            if usable is not None and usable != machine["cpu_count"]:
+                cores += f" ({usable} usable)"
+            parts.append(cores)
+        for key, label in (("arch", ""), ("os", ""), ("python", "Python "), ("torch", "torch "), ("numpy", "numpy ")):
+            if machine.get(key):
+                parts.append(f"{label}{machine[key]}")
+        return format_value(", ".join(parts))
+    if isinstance(machine, str) and machine.strip():
+        return format_value(machine.strip())
+    hints = [
+        f"{key} {format_value(data[key])}"
+        for key in MACHINE_HINTS
+        if isinstance(data, dict) and key in data and not isinstance(data[key], (dict, list))
+    ]
+    return NOT_RECORDED + (f" (recorded: {', '.join(hints)})" if hints else "")
+
+
+@dataclass
+class ResultsFile:
+    name: str
+    path: Path
+    data: Any
+    error: str = ""
+
+
+def load_results(results_dir: Path) -> list[ResultsFile]:
+    files = []
+    for path in sorted(results_dir.glob("*.json")):
+        try:
+            files.append(ResultsFile(path.stem, path, json.loads(path.read_text())))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            files.append(ResultsFile(path.stem, path, None, f"unreadable: {exc}"))
+    return files
+
+
+def _link(target: Path, out: Path) -> str:
+    return Path(os.path.relpath(target.resolve(), out.resolve().parent)).as_posix()
+
+
+def _shown(target: Path) -> str:
+    try:
+        return target.resolve().relative_to(ROOT).as_posix()
+    except ValueError:
+        return target.name
+
+
+def render(files: list[ResultsFile], out: Path) -> str:
+    lines = [
+        "# Measured figures",
+        "",
+        "Generated by `python bench/report.py` from `bench/results/*.json`; do not edit it by hand. Each",
+        "benchmark (`make bench` runs them all) prints its figures and writes its JSON; rerun the report",
+        "afterwards (`python bench/report.py --check` tells whether this page is up to date). Single figures",
+        "from a shared machine vary between runs; ratios measured side by side in one run are the robust part.",
+        "",
+        "## Where each figure was measured",
+        "",
+        "| results file | written by | machine | figures |",
+        "| --- | --- | --- | --- |",
+    ]
+    for f in files:
+        script = ROOT / "bench" / f"bench_{f.name}.py"
+        writer = f"`{_shown(script)}`" if script.exists() else "-"
+        machine = describe_machine(f.data) if not f.error else f.error
+        count = len(flatten(f.data)) if not f.error else 0
+        lines.append(f"| [{f.path.name}]({_link(f.path, out)}) | {writer} | {machine} | {count} |")
+    lines += ["", "## Headline figures", "", "| figure | value | results file | machine |", "| --- | --- | --- | --- |"]
+    order = {name: i for i, name in enumerate(HEADLINES)}
+    for f in sorted(files, key=lambda f: order.get(f.name, len(order))):
+        if f.error or not isinstance(f.data, dict):
+            continue
+        for label, pick, unit in HEADLINES.get(f.name, []):
+            value = pick(f.data)
+            if value is None:
+                continue
+            shown = format_value(value) + (f" {unit}" if unit and unit != "x" else unit)
+            lines.append(f"| {format_value(label)} | {shown} | {f.path.name} | {describe_machine(f.data)} |")
+    lines += ["", "## All figures, by results file", ""]
+    for f in files:
+        lines += [f"### {f.name} ([{f.path.name}]({_link(f.path, out)}))", ""]
+        if f.error:
+            lines += [f"Not read: {f.error}.", ""]
+            continue
+        rows = flatten(f.data)
+        lines += [
+            f"Measured on: {describe_machine(f.data)}.",
+            "",
+            f"<details><summary>{len(rows)} figures</summary>",
+            "",
+            "| figure | value |",
+            "| --- | --- |",
+        ]
+        lines += [f"| `{key}` | {value} |" for key, value in rows]
+        lines += ["", "</details>", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results", type=Path, default=DEFAULT_RESULTS, help="folder of benchmark JSON files")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="the page to write")
+    parser.add_argument("--check", action="store_true", help="write nothing; exit 1 when the page is out of date")
+    args = parser.parse_args(argv)
+    if not args.results.is_dir():
+        print(f"report: results folder {args.results} does not exist", file=sys.stderr)
+        return 2
+    files = load_results(args.results)
+    if not files:
+        print(f"report: no *.json in {args.results}", file=sys.stderr)
+        return 2
+    page = render(files, args.out)
+    if args.check:
+        current = args.out.read_text() if args.out.exists() else ""
+        if current != page:
+            print(f"report: {args.out} is out of date; run python bench/report.py", file=sys.stderr)
+            return 1
+        return 0
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(page)
+    print(f"report: {len(files)} results files -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
