@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import Float64MultiArray
 
-    from morl_control.log.episode_log import read_log
+    from morl_control.log import read_log
     from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
     from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 

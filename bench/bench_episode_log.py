@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from morl_control.log.episode_log import BHF_LEVELS_KN, EpisodeLogWriter, EpisodeRecord, episode_messages, read_log
+from morl_control.log import BHF_LEVELS_KN, EpisodeLogWriter, EpisodeRecord, episode_messages, read_log
 
 N_EPISODES = 1000
 

@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))
 from test_episode_log import make_episode  # noqa: E402
 
-from morl_control.log.episode_log import EpisodeLogWriter, part_path, read_run  # noqa: E402
+from morl_control.log import EpisodeLogWriter, part_path, read_run  # noqa: E402
 
 
 def run(directory: Path, episodes: int, rotate_every: int) -> dict:

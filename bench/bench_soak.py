@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import Float64MultiArray
 
-    from morl_control.log.episode_log import find_parts, read_run
+    from morl_control.log import find_parts, read_run
     from morl_interfaces.topics import ACTIVE_WEIGHTS, STATUS, WEIGHTS
     from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 

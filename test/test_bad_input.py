@@ -21,7 +21,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from morl_control.learning.checkpoint import CheckpointError, load_checkpoint, save_learner
-from morl_control.log.episode_log import EpisodeLogWriter, read_log
+from morl_control.log import EpisodeLogWriter, read_log
 from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, WEIGHTS
 from morl_interfaces.ros_io import to_msg
 
@@ -79,14 +79,15 @@ def agent(ros_context, tmp_path_factory):
     partial, _ = press_episode(process, FINISHED_EPISODES, stages=3)
     for msg in partial:
         node._on_observation(msg)
-    assert node.learner.dataset_size == FINISHED_EPISODES and node.retrain_count == 1
+    assert node.core.learner.dataset_size == FINISHED_EPISODES and node.core.retrain_count == 1
     node.valid_partial = partial  # the messages already received for the episode in progress
     yield node
-    node.shutdown()
+    node.core.shutdown()
     node.destroy_node()
 
 
 def snapshot(node) -> dict:
+    node = node.core
     obs, actions, rewards = node.learner.dataset(0)
     current = node.current
     return {"obs": obs, "actions": actions, "rewards": rewards,
@@ -109,9 +110,9 @@ def assert_unchanged(before: dict, after: dict) -> None:
 
 
 def assert_rejected(node, msg, callback) -> None:
-    before, rejected = snapshot(node), node.rejected_messages
+    before, rejected = snapshot(node), node.core.rejected_messages
     callback(msg)
-    assert node.rejected_messages == rejected + 1, "the bad message must be rejected and counted"
+    assert node.core.rejected_messages == rejected + 1, "the bad message must be rejected and counted"
     assert_unchanged(before, snapshot(node))
 
 
@@ -380,7 +381,7 @@ def test_malformed_ros_parameter_file_stops_the_agent_with_a_message(tmp_path):
 # ------------------------------------------------------------------------------------- MCAP logs
 @pytest.fixture(scope="module")
 def small_log(tmp_path_factory) -> tuple[Path, list]:
-    from morl_control.log.episode_log import EpisodeRecord
+    from morl_control.log import EpisodeRecord
 
     path = tmp_path_factory.mktemp("log") / "run.mcap"
     rng = np.random.default_rng(0)

@@ -13,8 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from morl_interfaces import topics as m
-from morl_control.log.episode_log import (
+from morl_control.log import (
     BHF_LEVELS_KN,
     FLOAT64_MULTI_ARRAY_DEFINITION,
     SCHEMA_NAME,
@@ -23,6 +22,7 @@ from morl_control.log.episode_log import (
     LogError,
     read_log,
 )
+from morl_interfaces import topics as m
 
 
 def make_episode(episode: int, rng: np.random.Generator, weights=(5.0, 5.0)) -> EpisodeRecord:
@@ -243,7 +243,7 @@ def test_killed_writer_keeps_every_ended_episode(tmp_path):
         import sys; sys.path.insert(0, sys_path)
         from test_episode_log import make_episode
         from morl_interfaces import topics as m
-        from morl_control.log.episode_log import EpisodeLogWriter
+        from morl_control.log import EpisodeLogWriter
         rng = np.random.default_rng(0)
         log = EpisodeLogWriter({str(path)!r})
         for e in range(5):

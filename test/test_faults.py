@@ -12,7 +12,7 @@ import numpy as np
 from std_msgs.msg import Float64MultiArray
 
 from morl_control.learning.checkpoint import load_checkpoint
-from morl_control.log.episode_log import read_log
+from morl_control.log import read_log
 from morl_interfaces.topics import OBSERVATION
 from morl_interfaces.ros_io import from_msg, qos_for
 from test_ros_system import Watcher, agent_command, press_command

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from morl_control.log.analysis import EpisodeTable, summaries_to_dict, task_summaries
-from morl_control.log.episode_log import (
+from morl_control.log import (
     PART_METADATA,
     EpisodeLogWriter,
     LogError,

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from morl_control.log.episode_log import EpisodeLogWriter
+from morl_control.log import EpisodeLogWriter
 from morl_control.log.replay import main
 from test_episode_log import make_episode
 

@@ -7,7 +7,7 @@ import pytest
 from std_msgs.msg import Float64MultiArray
 
 from conftest import python_module_command, wait_for_publishers, wait_for_subscribers
-from morl_control.log.episode_log import read_log
+from morl_control.log import read_log
 from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
 from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 

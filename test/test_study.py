@@ -123,7 +123,7 @@ def test_epsilon_restarts_per_task_and_baseline_starts_each_task_from_scratch(ti
 
 def test_mcap_output_is_the_live_agent_format(tiny_run):
     from morl_control.log.analysis import EpisodeTable
-    from morl_control.log.episode_log import read_log
+    from morl_control.log import read_log
 
     contents = read_log(study.run_directory_paths(tiny_run, "off_policy", 2)["mcap"])
     assert contents.recovery.complete_episodes == 40

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 from morl_interfaces.scalarization import harmonic_mean  # noqa: E402
 
 if TYPE_CHECKING:
-    from morl_control.log.episode_log import LogContents
+    from morl_control.log import LogContents
 
 __all__ = [
     "DEFAULT_REWARD_SCALE", "EpisodeTable", "TaskSummary", "auto_marker_spacing", "expectation_deviation",

@@ -7,7 +7,7 @@ recovered, print the per-task summary table and write the paper's Fig. 3 and Fig
 
 Without ``--join`` every file is its own run. With ``--join`` the files are one run: each first file
 brings its ``<stem>.partNNN.mcap`` parts from beside it (listing parts too is fine, each is read once);
-episodes are merged by id (:func:`morl_control.log.episode_log.merge_logs`); the recovery is reported per
+episodes are merged by id (:func:`morl_control.log.merge_logs`); the recovery is reported per
 file and in total.
 
 Exit status: 0 when every log gave at least one complete episode, 1 otherwise (the reason is printed).
@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from morl_control.log.episode_log import LogContents, LogError, read_log, read_run
+from morl_control.log import LogContents, LogError, read_log, read_run
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -511,7 +511,7 @@ def run_unit(config_data: Mapping[str, Any], variant_name: str, experiments: Seq
 def _write_mcap(path: Path, rec: _Recorder, j: int, weights: np.ndarray, friction: np.ndarray,
                 config: StudyConfig, variant: VariantSpec, experiment: int) -> None:
     """One experiment in the live agent's MCAP format (``morl-replay`` reads it)."""
-    from morl_control.log.episode_log import BHF_LEVELS_KN, EpisodeLogWriter, EpisodeRecord
+    from morl_control.log import BHF_LEVELS_KN, EpisodeLogWriter, EpisodeRecord
 
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
