@@ -176,10 +176,10 @@ def test_bad_observations_are_rejected_and_change_nothing(agent, data):
 
 def test_repeated_observations_are_answered_not_learned_twice(agent):
     before = snapshot(agent)
-    duplicates = agent.duplicate_messages
+    duplicates = agent.core.duplicate_messages
     for msg in agent.valid_partial:  # the press re-sends what it already sent
         agent._on_observation(msg)
-    assert agent.duplicate_messages == duplicates + len(agent.valid_partial)
+    assert agent.core.duplicate_messages == duplicates + len(agent.valid_partial)
     assert_unchanged(before, snapshot(agent))
 
 
