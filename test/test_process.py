@@ -6,9 +6,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
-from sim_node.process import (N_ACTIONS, N_STAGES, OBSERVATION_FIELDS, ConfigError, DeepDrawingProcess,
-                              ProcessConfig, friction_level_probabilities, sample_friction, simulate_schedules)
+from sim_node.process import (
+    N_ACTIONS,
+    N_STAGES,
+    OBSERVATION_FIELDS,
+    ConfigError,
+    DeepDrawingProcess,
+    ProcessConfig,
+    friction_level_probabilities,
+    sample_friction,
+    simulate_schedules,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 LEVELS = ProcessConfig().friction_levels
@@ -221,7 +232,7 @@ def test_magnitudes_match_the_reference_process(constant_runs: dict, random_runs
 
 def test_tearing_is_flagged_with_zero_reward_and_force_below_the_wall_strength(constant_runs: dict) -> None:
     cfg = ProcessConfig()
-    g, m = cfg.geometry, cfg.material
+    g = cfg.geometry
     r_wall = 0.5 * (g.punch_radius_mm + g.die_opening_radius_mm)
     strength = 2 * math.pi * r_wall * g.sheet_thickness_mm * 529.0  # Considere Rm of the flow curve
     failed_any = False
@@ -283,8 +294,10 @@ def test_flange_tilt_forms_early_under_a_light_holder_and_a_firm_one_flattens_it
     assert tilt[1, 1] < 0.5 * tilt[0, 1]  # held flat while it would form: little tilt later
     assert tilt[2, 0] > 0.05 and tilt[2, 2] <= 0.5 * math.exp(-14.0) + 1e-12  # a firm holder flattens a formed tilt
     seated = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict({"calibration": {"holder_seating_mm": 0.002}}))
-    np.testing.assert_allclose(seated["observations"][:, 1:, 2] - simulate_schedules(CONSTANT, 0.028)["observations"][:, 1:, 2],
-                               np.broadcast_to(-0.002 * ProcessConfig().bhf_levels_kN[:, None] / 100, (N_ACTIONS, N_STAGES)),
+    unseated = simulate_schedules(CONSTANT, 0.028)
+    np.testing.assert_allclose(seated["observations"][:, 1:, 2] - unseated["observations"][:, 1:, 2],
+                               np.broadcast_to(-0.002 * ProcessConfig().bhf_levels_kN[:, None] / 100,
+                                               (N_ACTIONS, N_STAGES)),
                                atol=1e-12)
 
 
@@ -316,7 +329,8 @@ def test_gradual_die_bending_lets_the_flange_move_in_the_first_stage() -> None:
     """With Siebel's bending term from the first mm the wall alone stretches at 2 mm (the mean infeed is
     negative: material moves out along the stretched profile); a gradual onset draws the flange in."""
     plain = simulate_schedules(CONSTANT, 0.028)
-    onset = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict({"calibration": {"die_bending_onset_deg": 30.0}}))
+    onset = simulate_schedules(CONSTANT, 0.028,
+                               ProcessConfig.from_dict({"calibration": {"die_bending_onset_deg": 30.0}}))
     assert np.all(plain["observations"][:, 1, 1] < 0) and np.all(onset["observations"][:, 1, 1] > 0)
     assert np.all(onset["observations"][:, 1, 0] < plain["observations"][:, 1, 0])  # less tension at 2 mm
     # the flange starts earlier, the stroke's end barely moves (its bending is in full force by then)
@@ -336,18 +350,18 @@ def test_blocked_integration_of_large_batches_is_exact(monkeypatch: pytest.Monke
         np.testing.assert_array_equal(whole[key], blocked[key])
 
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
-
-
 @settings(max_examples=25, deadline=None)
 @given(schedule=st.lists(st.integers(0, N_ACTIONS - 1), min_size=N_STAGES, max_size=N_STAGES),
        level=st.integers(0, len(LEVELS) - 1))
+@example(schedule=[1, 6, 0, 0, 0], level=int(np.argmin(np.abs(LEVELS - 0.14))))  # torn in stage 2, rim unmoved
 def test_any_schedule_gives_finite_bounded_results(schedule: list[int], level: int) -> None:
     r = simulate_schedules(np.array([schedule]), LEVELS[level])
     assert np.all(np.isfinite(r["observations"]))
     assert np.all((r["rewards"] >= 0) & (r["rewards"] <= 10))
     cfg = ProcessConfig()
     assert 0 < r["min_thickness_mm"][0] <= cfg.geometry.sheet_thickness_mm
-    assert 0 < r["rim_draw_in_mm"][0] < cfg.geometry.blank_radius_mm - 28.5 + 1e-9
+    # A part that tears before its flange moves keeps the blank's rim (draw-in 0); a finished part has drawn in.
+    assert 0 <= r["rim_draw_in_mm"][0] < cfg.geometry.blank_radius_mm - 28.5 + 1e-9
+    assert r["failed"][0] or r["rim_draw_in_mm"][0] > 0
     if r["failed"][0]:
         np.testing.assert_array_equal(r["rewards"][0], 0.0)
