@@ -1,5 +1,5 @@
 # Agent node parameters (ros2 run morl_control agent --ros-args --params-file config/agent.yaml).
-# Learner settings carry the names of morl_control.learning.nfq.LearnerConfig; defaults = the seed paper.
+# Learner settings carry the names of morl_control.learning.nfq.LearnerConfig; defaults = the paper's.
 /**:
   ros__parameters:
     variant: morl              # morl | baseline | relabelled | weight_conditioned

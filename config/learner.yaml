@@ -1,5 +1,5 @@
 # MORL-NFQ learner defaults (read by morl_control.learning.nfq.LearnerConfig.from_yaml / from_dict).
-# Values are the seed paper's where it gives one; see README.md "Design decisions" for the rest.
+# Values are the paper's where it gives one; docs/decisions/learner.md gives the reasons for the rest.
 variant: morl                 # morl | baseline | relabelled | weight_conditioned
 update: off_policy            # off_policy (component-wise Q-learning target) | on_policy (SARSA, a' sampled)
 off_policy_max: componentwise # componentwise (paper) | scalarized (a' = argmax f(Q_t+1, w))

@@ -1,6 +1,6 @@
 # Default process configuration of the simulated press (sim_node.process.ProcessConfig.from_yaml).
 # Sections mirror the dataclasses; every key is optional (defaults as here), unknown keys are errors.
-# Values from ../shared/docs/reference-process.md except `calibration` (the reduced model's empirical
+# Values of the reference process (docs/process.md) except `calibration` (the reduced model's empirical
 # coefficients, fitted to the reference magnitudes; an FE calibration refits them without code changes)
 # and `numerics` (discretisation). Units: mm, kN for BHF, N for forces, MPa for stresses.
 geometry: {blank_radius_mm: 40.0, sheet_thickness_mm: 2.5, punch_radius_mm: 20.0,

@@ -2,8 +2,8 @@
 #   morl-fe-validate --data data/fe/cax8 --calibrate --fit-kinds constant,random --hold-out 'random0[2-3]' \
 #     --global-iterations 60 --fit-from <the previous fit>
 # on 40 runs (the 20 solved constants and random000-random019; random020-random038 held out), cost
-# 1.993 -> 1.857. Fitted in steps as issue 7 added coefficients, each step starting from the last fit;
-# a refit starts here with --fit-from config/process_calibrated.yaml. Report: data/fe/cax8/validation/validation.md
+# 1.993 -> 1.857. A refit starts here (--fit-from config/process_calibrated.yaml), so the search begins at
+# the last fit when the model gains a coefficient. Report: data/fe/cax8/validation/validation.md
 calibration:
   flange_resistance_factor: 0.8791014829253435
   bending_factor: 2.2600771814806384

@@ -1,4 +1,4 @@
-# The seed paper's study (section IV, Fig. 3-5) plus our variants. Run with
+# The paper's study (section IV, Fig. 3-5) plus our variants. Run with
 #   morl-study config/study_paper.yaml --results results/paper
 # Every variant runs the same task sequences, friction and noise draws (paired comparison).
 study:
@@ -9,7 +9,7 @@ study:
   episodes_per_task: 1000
   w_thickness_choices: [1, 2, 3, 4, 5, 6, 7, 8, 9]   # w_infeed = weight_sum - w_thickness
   weight_sum: 10.0
-  distinct_consecutive: true  # a reconfiguration changes the weights (README.md "Design decisions")
+  distinct_consecutive: true  # a reconfiguration changes the weights (docs/decisions/study.md, ST1)
   baseline_tasks: all         # all: the baseline learns every task of each sequence from scratch
                               # (paired at every position; its 100 x 4 tasks include the paper's 100)
                               # first: only task a of each sequence (exactly 100 single tasks)

@@ -1,4 +1,4 @@
-# The seed paper's study exactly (section IV, Fig. 3-5): 100 off-policy and 100 on-policy MORL-NFQ
+# The paper's study exactly (section IV, Fig. 3-5): 100 off-policy and 100 on-policy MORL-NFQ
 # experiments of 4 tasks x 1000 episodes against the single-objective baseline, without our variants
 # (config/study_paper.yaml adds them; the weight-conditioned one is most of that file's cost). Run with
 #   morl-study config/study_paper_core.yaml --results results/paper_core
@@ -11,7 +11,7 @@ study:
   episodes_per_task: 1000
   w_thickness_choices: [1, 2, 3, 4, 5, 6, 7, 8, 9]   # w_infeed = weight_sum - w_thickness
   weight_sum: 10.0
-  distinct_consecutive: true  # a reconfiguration changes the weights (README.md "Design decisions")
+  distinct_consecutive: true  # a reconfiguration changes the weights (docs/decisions/study.md, ST1)
   baseline_tasks: all         # all: the baseline learns every task of each sequence from scratch
                               # (paired at every position; its 100 x 4 tasks include the paper's 100)
                               # first: only task a of each sequence (exactly 100 single tasks)

@@ -1,4 +1,4 @@
-# Candidate FE reference of issue 7 (docs/fem.md, "Investigation"; design decision D10):
+# The FE reference's settings (docs/decisions/fem.md, F1; evidence in docs/fem.md):
 # quadratic CAX8 blank (no locking), softer contact and half the increment for the tilting flange.
 fem:
   mesh:
