@@ -1,6 +1,6 @@
-"""The learner's L-BFGS fit as it was before the speed work (issue 5): autograd gradient, every
-line-search trial evaluates all K learners. Kept only so the benchmarks can measure old and new side by
-side in one run (bench_study.py, bench_learner.py); the learner uses morl_control.learning.qfunction.
+"""The autograd reference of the learner's L-BFGS fit: the same algorithm with autograd gradients, every
+line-search trial evaluating all K learners. The benchmarks measure it beside the learner's fit in one run
+(bench_study.py, bench_learner.py); the learner uses morl_control.learning.qfunction.
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
 Pure Python (numpy + subprocess); no ROS import. The pieces:
 
 - `FemConfig`: geometry, material, mesh, contact and solver settings (defaults = the reference process
-  of docs/reference-process.md and the converged settings of the FE notes).
+  of docs/process.md and the CalculiX settings of docs/fem.md).
 - `build_input_deck(bhf_schedule_kN, friction, config)`: the CalculiX (Abaqus-style) input deck of one
   run: axisymmetric blank, rigid-by-constraint punch, die and blank holder, Ludwik flow curve, Coulomb
   friction, a seating step (BHF ramped to the pre-stage value) and one static step per control stage
@@ -89,7 +89,7 @@ class Mesh:
     """Blank discretisation and tool facet sizes (mm)."""
 
     # Quadratic CAX8 40 x 3: CalculiX's linear CAX4 is a fully integrated C3D8 that locks and tears the
-    # wall at 40-140 kN where the reference does not (design decisions D1, D10).
+    # wall at 40-140 kN where the reference does not (docs/decisions/fem.md, F1).
     radial_elements: int = 40
     thickness_elements: int = 3
     tool_facet_straight_mm: float = 0.25
@@ -104,7 +104,7 @@ class Solver:
 
     executable: str = "ccx"
     # Softer penalty and half the increment of the CAX4 settings: CAX8 then converges at 20 kN too,
-    # where the flange tilts (D10); penetration at 400 MPa rim pressure stays below 0.01 mm.
+    # where the flange tilts (F1); penetration at 400 MPa rim pressure stays below 0.01 mm.
     contact_stiffness_N_per_mm3: float = 5.0e4
     stick_slope_fraction: float = 0.1
     max_increment_mm: float = 0.06

@@ -26,7 +26,7 @@ from sim_node import fem
 
 FRICTION_LEVELS = (0.014, 0.028, 0.056)
 PARETO_FRICTION = 0.028
-# Twice the default CAX8 40 x 3 density in both directions (a CAX8 120 x 7 run would cost hours here).
+# Twice the default CAX8 40 x 3 density in both directions (a CAX8 120 x 7 run would cost hours).
 MESH_CHECK = {"radial_elements": 80, "thickness_elements": 5}
 MESH_CHECK_ACTIONS = (3, 3, 3, 3, 3)
 
@@ -412,8 +412,8 @@ def mesh_convergence(rows: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
 
 # Weight of each quantity's residual group in the calibration: every group counts as much as one
 # value, whatever its length (15 stage values of an observable would otherwise drown the rewards),
-# times this factor. The rewards are what the learner sees, hence the larger share. (The holder offset
-# counted half until the model could represent the holder's tilt and memory, issue 7 session 3.)
+# times this factor. The rewards are what the learner sees, hence the larger share (docs/decisions/fem.md,
+# F9).
 CALIBRATION_WEIGHTS = {"punch_force_N": 1.0, "blank_infeed_mm": 1.0, "bh_offset_mm": 1.0, "rim_draw_in_mm": 1.0,
                        "min_thickness_mm": 1.0, "reward_infeed": 2.0, "reward_thickness": 2.0}
 

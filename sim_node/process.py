@@ -18,7 +18,7 @@ punch-stroke sub-steps per control stage, for ``n`` episodes at once (all state 
   geometric surface growth ``dA_geo(h)`` of the cup profile is exact for the rigid tool geometry);
 * punch force ``F_y = T sin(beta(h))`` with ``beta`` the profile angle of the free span.
 
-See docs/simulator.md for equations and calibration, README.md "Design decisions" for choices.
+See docs/simulator.md for equations and calibration, docs/decisions/simulator.md for choices.
 """
 from __future__ import annotations
 
@@ -721,7 +721,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         sigma_fm = 0.5 * (model.flow_stress(eps_entry) + model.flow_stress(eps_rim))
         ln_ratio = np.log(np.maximum(R_o, r_e) / r_e)
         # Siebel's terms on the initial sheet thickness (the classical form; the thickened flange
-        # enters only the volume bookkeeping), see README.md "Design decisions"
+        # enters only the volume bookkeeping): docs/decisions/simulator.md, S9
         flange_force = 2 * math.pi * r_e * s0 * c.flange_resistance_factor * sigma_fm * ln_ratio \
             + 2 * mu * bhf * 1e3
         bend_force = c.bending_factor * 2 * math.pi * model.r_w * s0 * model.flow_stress(eps_entry) \

@@ -229,7 +229,7 @@ def test_rewards_follow_the_reference_bounds():
     assert fem.reward_vector(9.09, 2.13, False) == pytest.approx([10.0, 10.0])
     assert fem.reward_vector(10.74, 1.85, False) == pytest.approx([0.0, 0.0])
     assert fem.reward_vector(9.915, 1.99, False) == pytest.approx([5.0, 5.0])
-    # One reward function for both backends: each term clipped into [0, 10] (design decision 6).
+    # One reward function for both backends: each term clipped into [0, 10] (docs/decisions/simulator.md, S6).
     assert fem.reward_vector(11.0, 2.1, False) == pytest.approx([0.0, 10 * 0.25 / 0.28])
     assert fem.reward_vector(8.0, 2.5, False) == pytest.approx([10.0, 10.0])
     assert fem.reward_vector(9.5, 2.0, True).tolist() == [0.0, 0.0]  # failed part

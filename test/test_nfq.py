@@ -86,7 +86,7 @@ def test_batched_learners_equal_each_learner_alone(variant):
                 assert alone.act(t, o[e, t]).action == a[e, t]
             if alone.record_episode(o[e], a[e], r[e]):
                 alone.retrain()
-        for t in range(5):  # bitwise: one torch thread, alignment-independent kernels (design decisions 5, 16)
+        for t in range(5):  # bitwise: one torch thread, alignment-independent kernels (decisions L5, L16)
             assert torch.equal(alone.models.thetas[t][0], batch.models.thetas[t][j])
     assert recorded[1].shape == (4, 5)
 
