@@ -558,8 +558,8 @@ class SolverOutcome:
     dat_text: str
     wall_s: float
     increments: int
-    # Stopped from outside (wall-clock limit, SIGTERM/SIGKILL/SIGINT/SIGHUP): a fact about this machine
-    # and its operator, not about the model. A crash of ccx itself (SIGSEGV, SIGABRT) is not transient.
+    # Stopped from outside (wall-clock limit, SIGTERM/SIGKILL/SIGINT/SIGHUP): a fact about the machine's
+    # load and its operator, not about the model. A crash of ccx itself (SIGSEGV, SIGABRT) is not transient.
     transient: bool = False
 
 
