@@ -17,14 +17,17 @@
     w_infeed: 5.0              # initial weights (a latched morl/weights sample overrides them)
     w_thickness: 5.0
     seed: 0
+    process_config_path: ""  # the process YAML the press uses (its BHF levels); "" = the default process
     background_retrain: true
     retrain_mode: thread       # thread (fastest on 2 cores) | process: a worker process fits (no GIL sharing)
-    checkpoint_path: runs/agent_checkpoint.pt
+    checkpoint_path: runs/{node}/checkpoint.pt   # {node}: the namespace and name, e.g. runs/cell1/agent/
     checkpoint_period: 100
     resume: true
-    log_path: "runs/agent-{stamp}.mcap"
+    take_checkpoint_learner: false  # true: run a checkpoint's learner even where it differs from these settings
+    log_path: "runs/{node}/agent-{stamp}.mcap"
     log_fsync: false
     log_rotate_episodes: 0     # 0 = one log file per run; N = new part <stem>.partNNN.mcap every N episodes
     episode_timeout_s: 5.0     # discard an unfinished episode after this long without a press message
     weights_discovery_s: 1.0   # listen for latched weights before controlling
+    weights_key_file: ""       # HMAC key: only signed morl/weights are taken (morl-reconfigure --key-file)
     stats_path: ""
