@@ -1,138 +1,33 @@
 """PressNode (entry point ``press``): the simulated deep-drawing press on ROS 2.
 
-Runs episodes back to back on :class:`sim_node.process.DeepDrawingProcess` (``backend: fast``, the
-one simulator core of live system and study) or on the CalculiX FE reference :class:`sim_node.fem.FemProcess`
-(``backend: fem``: lockstep only, each new BHF prefix one ccx run of minutes, repeated prefixes cached):
-publishes the observation before each control stage on ``press/observation``, waits for that stage's
-``press/bhf_command``, simulates the stage, and publishes ``press/episode_result`` after the last one.
-
-Modes:
-- ``lockstep`` (default): a stage advances as soon as its command arrives; the pending observation is
-  re-sent every ``resend_s`` while no command comes (a controller that joins late or restarts resumes).
-- ``timed``: each stage lasts ``period_s``; a command that misses the deadline makes the press hold
-  ``safe_bhf_kN`` for that stage, and the episode result carries ``deadline_missed = 1``.
-
-Commands for another episode or stage, or with a force that is not one of the BHF levels, are rejected
-with a logged reason and counted; the node keeps running.
+A thin node over :class:`sim_node.press.PressProtocol` (the episode protocol, modes and pairing are
+described there): it declares the parameters, builds the process model (``backend: fast``, the one
+simulator core of live system and study, or the CalculiX FE reference ``backend: fem``), and forwards
+``press/bhf_command`` (with the sender's GID) and ``morl/status`` to the protocol, publishing the
+``press/observation`` and ``press/episode_result`` it returns. ``press/description`` (latched) states
+the BHF levels, the stage count and this node's name.
 """
 from __future__ import annotations
 
 import argparse
 import signal
 import sys
-import time
-from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
-import numpy as np
 import rclpy
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 
-from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, MessageError
-from morl_interfaces.ros_io import from_msg, init_node_process, qos_for, to_msg
+from morl_interfaces.description import press_description
+from morl_interfaces.ros_io import (LATCHED_QOS, SenderSubscription, discovery_summary, from_msg, init_node_process,
+                                    publisher_nodes, qos_for, to_msg)
+from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, PRESS_DESCRIPTION, STATUS, MessageError
+from sim_node.press import (BACKENDS, PRESS_PARAMETERS, Log, PressConfigError, PressProtocol, PressSettings, Publish,
+                            deep_merge, nest_dotted)
 
-MODES = ("lockstep", "timed")
-
-# name -> (default, description); every one is a declared ROS parameter (config/press.yaml).
-PRESS_PARAMETERS: dict[str, tuple[Any, str]] = {
-    "episodes": (0, "episodes to run, then exit 0; 0 = until stopped"),
-    "first_episode": (0, "id of the first episode"),
-    "seed": (0, "simulator seed (friction and noise streams); -1 = nondeterministic"),
-    "mode": ("lockstep", "lockstep | timed"),
-    "period_s": (0.05, "timed mode: duration of one control stage (the command deadline)"),
-    "safe_bhf_kN": (80.0, "timed mode: BHF held when a command misses its deadline (one of the levels)"),
-    "resend_s": (1.0, "lockstep: re-send the pending observation after this long without a command"),
-    "wait_for_agent_s": (0.0, "wait this long for a matched controller before starting; 0 = forever"),
-    "process_config_path": ("", "YAML file of sim_node.process.ProcessConfig; empty = defaults"),
-    "backend": ("fast", "fast (the reduced model, milliseconds) | fem (CalculiX, minutes per stage; lockstep only)"),
-    "fem_config_path": ("", "backend fem: YAML of FE-only settings (mesh, solver); empty = the defaults"),
-    "fem_cache_dir": ("", "backend fem: FE result cache directory; empty = $MORL_FEM_CACHE or ~/.cache/morl_control/fem"),
-}
-BACKENDS = ("fast", "fem")
 ROS_BUILTIN_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
 PROCESS_PREFIX = "process"
 """Nested ``process:`` parameters (noise, friction, ...) override ProcessConfig fields."""
-
-
-class PressConfigError(ValueError):
-    """Invalid press node settings."""
-
-
-@dataclass(frozen=True)
-class PressSettings:
-    """Validated node settings (everything but the process model)."""
-
-    episodes: int
-    first_episode: int
-    seed: int | None
-    mode: str
-    period_s: float
-    safe_bhf_kN: float
-    resend_s: float
-    wait_for_agent_s: float
-
-    @classmethod
-    def from_parameters(cls, values: Mapping[str, Any], bhf_levels_kN: Sequence[float]) -> "PressSettings":
-        if values["mode"] not in MODES:
-            raise PressConfigError(f"parameter mode must be one of {MODES}, got {values['mode']!r}")
-        for key in ("episodes", "first_episode"):
-            if int(values[key]) < 0:
-                raise PressConfigError(f"parameter {key} must be >= 0, got {values[key]}")
-        for key in ("period_s", "resend_s"):
-            if not float(values[key]) > 0:
-                raise PressConfigError(f"parameter {key} must be > 0, got {values[key]}")
-        if float(values["wait_for_agent_s"]) < 0:
-            raise PressConfigError(f"parameter wait_for_agent_s must be >= 0, got {values['wait_for_agent_s']}")
-        if level_index(float(values["safe_bhf_kN"]), bhf_levels_kN) is None:
-            raise PressConfigError(f"parameter safe_bhf_kN={values['safe_bhf_kN']} is not one of the BHF "
-                                   f"levels {list(bhf_levels_kN)}")
-        seed = int(values["seed"])
-        return cls(int(values["episodes"]), int(values["first_episode"]), None if seed < 0 else seed,
-                   str(values["mode"]), float(values["period_s"]), float(values["safe_bhf_kN"]),
-                   float(values["resend_s"]), float(values["wait_for_agent_s"]))
-
-
-def level_index(bhf_kN: float, levels_kN: Sequence[float], tol: float = 1e-6) -> int | None:
-    """Index of ``bhf_kN`` among the BHF levels, or None when it is off the grid."""
-    for index, level in enumerate(levels_kN):
-        if abs(float(level) - bhf_kN) <= tol:
-            return index
-    return None
-
-
-def check_command(command: Mapping[str, float], episode: int, stage: int,
-                  levels_kN: Sequence[float]) -> tuple[int | None, str]:
-    """``(action index, "")`` for an acceptable command, else ``(None, reason)``."""
-    if command["episode"] != episode or command["stage"] != stage:
-        return None, (f"command for episode {command['episode']} stage {command['stage']}, "
-                      f"but the press waits for episode {episode} stage {stage}")
-    action = level_index(command["bhf_kN"], levels_kN)
-    if action is None:
-        return None, f"BHF {command['bhf_kN']} kN is not one of the levels {list(levels_kN)}"
-    return action, ""
-
-
-def nest_dotted(flat: Mapping[str, Any]) -> dict[str, Any]:
-    """``{"noise.force": 1}`` -> ``{"noise": {"force": 1}}`` (ROS flattens nested YAML parameters)."""
-    nested: dict[str, Any] = {}
-    for dotted, value in flat.items():
-        parts = dotted.split(".")
-        node = nested
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = list(value) if isinstance(value, (list, tuple)) else value
-    return nested
-
-
-def deep_merge(base: dict[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = deep_merge(dict(out[key]), value)
-        else:
-            out[key] = value
-    return out
 
 
 class PressNode(Node):
@@ -143,7 +38,7 @@ class PressNode(Node):
                          automatically_declare_parameters_from_overrides=True, **kwargs)
         from sim_node.process import DeepDrawingProcess, ProcessConfig
 
-        for name, (default, desc) in PRESS_PARAMETERS.items():
+        for name, (default, _) in PRESS_PARAMETERS.items():
             if not self.has_parameter(name):
                 self.declare_parameter(name, default)
         unknown = [name for name in self._parameters
@@ -162,25 +57,27 @@ class PressNode(Node):
         self.settings = PressSettings.from_parameters(values, self.levels_kN)
         self.backend = str(values["backend"])
         if self.backend == "fem":
-            self.process = self._fem_process(values)
+            process = self._fem_process(values)
         elif self.backend == "fast":
-            self.process = DeepDrawingProcess(self.process_config, seed=self.settings.seed)
+            process = DeepDrawingProcess(self.process_config, seed=self.settings.seed)
         else:
             raise PressConfigError(f"parameter backend must be one of {BACKENDS}, got {self.backend!r}")
+        self.protocol = PressProtocol(self.settings, self.levels_kN, process)
 
         self.observation_pub = self.create_publisher(Float64MultiArray, OBSERVATION.name, qos_for(OBSERVATION))
         self.result_pub = self.create_publisher(Float64MultiArray, EPISODE_RESULT.name, qos_for(EPISODE_RESULT))
-        self.command_sub = self.create_subscription(Float64MultiArray, BHF_COMMAND.name, self._on_command,
-                                                    qos_for(BHF_COMMAND))
-        self._stop_requested = False
-        self._waiting_for: tuple[int, int] | None = None
-        self._accepted_action: int | None = None
-        self.rejected_commands = 0
-        self.episodes_done = 0
-        self.deadline_misses = 0
+        self.description_pub = self.create_publisher(String, PRESS_DESCRIPTION, LATCHED_QOS)
+        self.description_pub.publish(String(data=press_description(self.levels_kN, self.get_fully_qualified_name())))
+        self.command_sub = SenderSubscription(self, Float64MultiArray, BHF_COMMAND.name, self._on_command,
+                                              qos_for(BHF_COMMAND))
+        self.status_sub = self.create_subscription(Float64MultiArray, STATUS.name, self._on_status, qos_for(STATUS))
+        self._topic_pubs = {OBSERVATION.name: self.observation_pub, EPISODE_RESULT.name: self.result_pub}
+        first = self.settings.first_episode
         self.get_logger().info(
             f"press ready: mode={self.settings.mode} episodes={self.settings.episodes or 'until stopped'} "
-            f"seed={self.settings.seed} levels={self.levels_kN} kN")
+            f"seed={self.settings.seed} levels={self.levels_kN} kN first_episode="
+            f"{first if first >= 0 else 'from the agent'} commands from "
+            f"{self.settings.agent_node or 'the first valid publisher'}; {discovery_summary() or 'discovery as set'}")
 
     def _fem_process(self, values: Mapping[str, Any]):
         """The CalculiX backend on this node's process config (geometry, schedule, rewards, noise)."""
@@ -201,151 +98,59 @@ class PressNode(Node):
                               cache_dir=values["fem_cache_dir"] or None)
 
     def request_stop(self) -> None:
-        """Finish at the next wait point (signal handlers call this)."""
-        self._stop_requested = True
+        """Finish at the next wake-up (signal handlers call this)."""
+        self.protocol.request_stop()
 
-    def _on_command(self, msg: Float64MultiArray) -> None:
+    def _on_command(self, msg: Float64MultiArray, sender: bytes) -> None:
         try:
             command = from_msg(BHF_COMMAND, msg)
         except MessageError as exc:
-            self._reject(f"malformed command: {exc}")
+            self._emit(self.protocol.on_malformed(str(exc)))
             return
-        if self._waiting_for is None:
-            self._reject(f"command for episode {command['episode']} stage {command['stage']} "
-                         f"while no stage is pending")
-            return
-        episode, stage = self._waiting_for
-        action, reason = check_command(command, episode, stage, self.levels_kN)
-        if action is None:
-            # A repeat of the command already taken for this stage is a benign duplicate.
-            if not (command["episode"] == episode and command["stage"] == stage
-                    and self._accepted_action is not None):
-                self._reject(reason)
-            return
-        if self._accepted_action is None:
-            self._accepted_action = action
+        self._emit(self.protocol.on_command(command, sender,
+                                            lambda: publisher_nodes(self, self.command_sub.topic_name)))
 
-    def _reject(self, reason: str) -> None:
-        self.rejected_commands += 1
-        self.get_logger().warning(f"rejected command: {reason}")
-
-    def _spin_for(self, seconds: float) -> None:
-        rclpy.spin_once(self, timeout_sec=max(seconds, 0.0))
-
-    def _wait_for_agent(self) -> bool:
-        limit = self.settings.wait_for_agent_s
-        start = time.monotonic()
-        announced = False
-        while not self._stop_requested:
-            if (self.observation_pub.get_subscription_count() > 0
-                    and self.command_sub.get_publisher_count() > 0
-                    and self.result_pub.get_subscription_count() > 0):
-                return True
-            if limit and time.monotonic() - start > limit:
-                self.get_logger().error(f"no controller matched within {limit:g} s")
-                return False
-            if not announced:
-                self.get_logger().info("waiting for a controller on press/observation and press/bhf_command")
-                announced = True
-            self._spin_for(0.05)
-        return False
-
-    def _publish_observation(self, episode: int, stage: int, row: np.ndarray) -> None:
-        values = {"episode": episode, "stage": stage}
-        values.update({field: float(v) for field, v in zip(OBSERVATION.fields[2:], row)})
-        self.observation_pub.publish(to_msg(OBSERVATION, values))
-
-    def _command_for(self, episode: int, stage: int, row: np.ndarray) -> tuple[int | None, bool]:
-        """Publish the observation, wait for the stage's command: ``(action, deadline_missed)``.
-
-        ``action`` is None only when a stop was requested while waiting (lockstep).
-        """
-        self._waiting_for = (episode, stage)
-        self._accepted_action = None
-        self._publish_observation(episode, stage, row)
-        start = time.monotonic()
+    def _on_status(self, msg: Float64MultiArray) -> None:
         try:
-            if self.settings.mode == "timed":
-                deadline = start + self.settings.period_s
-                while self._accepted_action is None and time.monotonic() < deadline:
-                    self._spin_for(deadline - time.monotonic())
-                if self._accepted_action is None:
-                    self.deadline_misses += 1
-                    self.get_logger().warning(
-                        f"episode {episode} stage {stage}: no command within {self.settings.period_s:g} s, "
-                        f"holding safe BHF {self.settings.safe_bhf_kN:g} kN")
-                    return level_index(self.settings.safe_bhf_kN, self.levels_kN), True
-                action = self._accepted_action
-                # The stage lasts the whole period; later commands for it are rejected.
-                while time.monotonic() < deadline:
-                    self._spin_for(deadline - time.monotonic())
-                return action, False
-            last_sent = start
-            while self._accepted_action is None and not self._stop_requested:
-                self._spin_for(0.1)
-                if self._accepted_action is None and time.monotonic() - last_sent > self.settings.resend_s:
-                    self._publish_observation(episode, stage, row)
-                    last_sent = time.monotonic()
-            return self._accepted_action, False
-        finally:
-            self._waiting_for = None
+            self.protocol.on_status(from_msg(STATUS, msg))
+        except MessageError as exc:
+            self.get_logger().warning(f"ignoring a malformed agent status: {exc}")
 
-    def run_episode(self, episode: int) -> bool:
-        """Run one episode; False when it was cut short by a stop request."""
-        from sim_node.process import N_STAGES
+    def _emit(self, outputs: Sequence[Publish | Log]) -> None:
+        for output in outputs:
+            if isinstance(output, Publish):
+                spec = OBSERVATION if output.topic == OBSERVATION.name else EPISODE_RESULT
+                self._topic_pubs[output.topic].publish(to_msg(spec, output.values))
+            elif output.level == "error":  # one call site per severity (rclpy requires it)
+                self.get_logger().error(output.text)
+            elif output.level == "warning":
+                self.get_logger().warning(output.text)
+            else:
+                self.get_logger().info(output.text)
 
-        observation = self.process.reset(1)
-        deadline_missed = False
-        failure_logged = False
-        info: dict[str, Any] = {}
-        reward = np.zeros((1, 2))
-        for stage in range(N_STAGES):
-            action, missed = self._command_for(episode, stage, observation[0])
-            if action is None:
-                return False
-            deadline_missed |= missed
-            observation, reward, done, info = self.process.step(np.array([action]))
-            if info.get("message") and not failure_logged:
-                failure_logged = True
-                self.get_logger().error(f"episode {episode} stage {stage}: {info['message']}; the episode is failed")
-        self._publish_observation(episode, N_STAGES, observation[0])
-        # A failed FE solve has no measure: 0 stands in (the message field must be finite), failed = 1.
-        measured = {name: float(np.asarray(info[name]).reshape(-1)[0]) for name in ("rim_draw_in_mm", "min_thickness_mm")}
-        measured = {name: value if np.isfinite(value) else 0.0 for name, value in measured.items()}
-        result = {
-            "episode": episode,
-            "reward_infeed": float(reward[0, 0]),
-            "reward_thickness": float(reward[0, 1]),
-            "failed": int(bool(np.asarray(info["failed"]).reshape(-1)[0])),
-            "deadline_missed": int(deadline_missed),
-            "sim_friction": float(np.asarray(info["friction"]).reshape(-1)[0]),
-            "sim_rim_draw_in_mm": measured["rim_draw_in_mm"],
-            "sim_min_thickness_mm": measured["min_thickness_mm"],
-        }
-        self.result_pub.publish(to_msg(EPISODE_RESULT, result))
-        self.episodes_done += 1
-        return True
+    def _controller_matched(self) -> bool:
+        return (self.observation_pub.get_subscription_count() > 0 and self.command_sub.get_publisher_count() > 0
+                and self.result_pub.get_subscription_count() > 0)
 
     def run(self) -> int:
         """Run the configured number of episodes (or until stopped); returns the exit status."""
-        if not self._wait_for_agent():
-            return 0 if self._stop_requested else 1
-        episode = self.settings.first_episode
-        started = time.monotonic()
-        while not self._stop_requested and (self.settings.episodes == 0
-                                            or self.episodes_done < self.settings.episodes):
-            if not self.run_episode(episode):
-                break
-            episode += 1
-        elapsed = time.monotonic() - started
+        protocol = self.protocol
+        while not protocol.finished:
+            rclpy.spin_once(self, timeout_sec=min(protocol.wait_s(), 0.1))
+            if protocol.running_since is None:
+                self._emit(protocol.tick(self._controller_matched(), self.status_sub.get_publisher_count()))
+            else:
+                self._emit(protocol.tick())
         # Give reliable writers a moment to deliver the last result before the process exits.
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            self._spin_for(0.05)
-        self.get_logger().info(
-            f"press done: {self.episodes_done} episodes in {elapsed:.1f} s, "
-            f"{self.rejected_commands} rejected commands, {self.deadline_misses} deadline misses")
-        return 0
+        end = protocol.clock() + 0.5
+        while protocol.clock() < end:
+            rclpy.spin_once(self, timeout_sec=0.05)
+        self.get_logger().info(protocol.summary())
+        return protocol.exit_status
+
+    def destroy_node(self) -> None:
+        self.command_sub.destroy()
+        super().destroy_node()
 
 
 def build_parser() -> argparse.ArgumentParser:
