@@ -3,19 +3,29 @@
 DDS isolation: every pytest run picks a random ROS_DOMAIN_ID and keeps discovery on this host, so
 parallel runs (other engineers, CI) do not see each other's nodes. The variables are set at import
 time, before any test imports rclpy, and are inherited by every node process a test starts.
+
+Markers: every test gets ``ros``, ``fem`` and ``slow`` from what it uses (see
+``pytest_collection_modifyitems``), so that ``pytest -m "not ros and not fem and not slow"`` is the fast loop.
+Hypothesis: the ``ci`` profile (derandomized, no deadline) is loaded when ``CI`` is set, ``dev`` otherwise;
+``HYPOTHESIS_PROFILE`` names one explicitly.
 """
 from __future__ import annotations
 
+import ast
+import functools
+import inspect
 import os
 import random
 import signal
 import subprocess
 import sys
+import textwrap
 import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
 
 import pytest
+from hypothesis import settings
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,6 +36,88 @@ os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
 os.environ.setdefault("VIRTUAL_ENV", sys.prefix)
 os.environ["PYTHONUNBUFFERED"] = "1"
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "0")
+
+# Loaded here, before the test modules are imported: their @settings inherit from the profile active then.
+settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
+settings.register_profile("dev", deadline=None, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if os.environ.get("CI") else "dev"))
+
+# ------------------------------------------------------------------------------------------------ markers
+ROS_FIXTURES = frozenset({"ros_node", "ros_context", "spawn"})
+# modules that import rclpy (or its message packages) when imported
+ROS_MODULES = ("rclpy", "std_msgs", "builtin_interfaces", "morl_interfaces.ros_io", "morl_control.ros", "sim_node.node")
+FEM_MODULES = ("sim_node.fem", "sim_node.fem_validation")
+FEM_NAMES = frozenset({"seed_fem_cache", "ccx"})
+# Over ~10 s each here (pytest --durations=0 on the non-ros, non-fem set, 2 shared cores); node ids,
+# a parametrized test by its base id.
+SLOW_TESTS = frozenset({
+    "test/test_nfq.py::test_expectation_deviation_off_policy_biased_on_policy_unbiased",  # 33 s
+    "test/test_nfq.py::test_batched_learners_equal_each_learner_alone",  # 25 s per variant
+    "test/test_nfq.py::test_same_seed_same_results_and_different_seed_differs",  # 18 s
+    "test/test_nfq.py::test_reconfiguration_keeps_data_and_baseline_empties_it",  # 16 s
+    "test/test_nfq.py::test_both_update_modes_learn_the_optimal_policy",  # 15 s per mode
+    "test/test_nfq.py::test_checkpoint_round_trip_continues_identically",  # 10 s
+    "test/test_study.py::test_sigterm_stops_the_worker_processes",  # 35 s
+})
+# Fixtures that cost more than ~10 s to set up: a whole tiny study (100 s), a colcon build (10 s).
+SLOW_FIXTURES = frozenset({"tiny_run", "workspace"})
+
+
+def _imported_modules(tree: ast.AST) -> set[str]:
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names.add(node.module)
+            names.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return names
+
+
+def _referenced_names(tree: ast.AST) -> set[str]:
+    names = {node.id for node in ast.walk(tree) if isinstance(node, ast.Name)}
+    names |= {node.attr for node in ast.walk(tree) if isinstance(node, ast.Attribute)}
+    return names | {node.value for node in ast.walk(tree)
+                    if isinstance(node, ast.Constant) and isinstance(node.value, str)}
+
+
+@functools.cache
+def _module_imports(path: Path) -> frozenset[str]:
+    """Imports at a test module's top level (not inside its functions: those count per test)."""
+    tree = ast.parse(path.read_text())
+    top = [node for node in tree.body if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef)]
+    return frozenset(_imported_modules(ast.Module(body=top, type_ignores=[])))
+
+
+@functools.cache
+def _function_uses(function: Callable) -> tuple[frozenset[str], frozenset[str]]:
+    """(imported modules, referenced names) of one test function's own body."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(function)))
+    except (OSError, TypeError, SyntaxError):
+        return frozenset(), frozenset()
+    return frozenset(_imported_modules(tree)), frozenset(_referenced_names(tree))
+
+
+def _names_any(modules: frozenset[str], prefixes: Sequence[str]) -> bool:
+    return any(m == p or m.startswith(p + ".") for m in modules for p in prefixes)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        fixtures = set(getattr(item, "fixturenames", ()))
+        modules = _module_imports(Path(item.path))
+        names: frozenset[str] = frozenset()
+        function = getattr(item, "function", None)
+        if function is not None:
+            own_modules, names = _function_uses(function)
+            modules = modules | own_modules
+        if fixtures & ROS_FIXTURES or _names_any(modules, ROS_MODULES):
+            item.add_marker(pytest.mark.ros)
+        if _names_any(modules, FEM_MODULES) or (names | fixtures) & FEM_NAMES:
+            item.add_marker(pytest.mark.fem)
+        if item.nodeid.split("[", 1)[0] in SLOW_TESTS or fixtures & SLOW_FIXTURES:
+            item.add_marker(pytest.mark.slow)
 
 
 class NodeProcess:
@@ -73,14 +165,14 @@ class NodeProcess:
         except subprocess.TimeoutExpired:
             self.kill()
             raise AssertionError(f"{self.name} did not exit within {timeout} s after signal {sig}:\n"
-                                 f"{self.output()[-3000:]}")
+                                 f"{self.output()[-3000:]}") from None
 
     def wait(self, timeout: float) -> int:
         try:
             return self.popen.wait(timeout)
         except subprocess.TimeoutExpired:
             self.kill()
-            raise AssertionError(f"{self.name} did not finish within {timeout} s:\n{self.output()[-3000:]}")
+            raise AssertionError(f"{self.name} did not finish within {timeout} s:\n{self.output()[-3000:]}") from None
 
     def kill(self) -> None:
         if self.alive():
@@ -167,8 +259,6 @@ def wait_for_publishers(node, subscription, count: int = 1, timeout: float = 20.
 def seed_fem_cache(cache_dir: Path, run_id: str, dataset: Path = REPO_ROOT / "data" / "fe" / "cax8"):
     """Fill an FE result cache with every prefix of one committed CalculiX run (real FE numbers, no
     solve needed); returns (FemConfig of the dataset, the run's row)."""
-    import json
-
     import numpy as np
 
     from sim_node import fem
