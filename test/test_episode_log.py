@@ -97,10 +97,10 @@ def test_mcap_profile_schema_and_qos_follow_ros2(tmp_path):
         assert "MSG: std_msgs/MultiArrayLayout" in schema.data.decode()
         assert "MSG: std_msgs/MultiArrayDimension" in schema.data.decode()
         channels = {c.topic: c for c in summary.channels.values()}
-        assert set(channels) == set(m.ALL_TOPICS)
+        assert set(channels) == {"/" + name for name in m.ALL_TOPICS}  # absolute, as rosbag2 records them
         assert all(c.message_encoding == "cdr" for c in channels.values())
-        assert "transient_local" in channels["morl/active_weights"].metadata["offered_qos_profiles"]
-        assert "depth: 10" in channels["press/observation"].metadata["offered_qos_profiles"]
+        assert "transient_local" in channels["/morl/active_weights"].metadata["offered_qos_profiles"]
+        assert "depth: 10" in channels["/press/observation"].metadata["offered_qos_profiles"]
 
 
 def test_schema_text_is_the_installed_std_msgs_definition():
@@ -131,17 +131,17 @@ def test_rosbags_decodes_the_file_and_its_messages(tmp_path):
     records, _ = write_run(path, 4)
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         topics = {c.topic: c for c in reader.connections}
-        assert topics["press/observation"].msgtype == SCHEMA_NAME
-        qos = topics["morl/weights"].ext.offered_qos_profiles[0]
+        assert topics["/press/observation"].msgtype == SCHEMA_NAME
+        qos = topics["/morl/weights"].ext.offered_qos_profiles[0]
         assert qos.durability.name == "TRANSIENT_LOCAL" and qos.depth == 1
         results = []
-        for conn, stamp, raw in reader.messages(connections=[topics["press/episode_result"]]):
+        for conn, stamp, raw in reader.messages(connections=[topics["/press/episode_result"]]):
             msg = reader.deserialize(raw, conn.msgtype)
             results.append(m.EPISODE_RESULT.decode([d.label for d in msg.layout.dim], msg.data))
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert [r["episode"] for r in results] == [0, 1, 2, 3]
     assert results[2]["reward_infeed"] == records[2].reward[0]
-    assert counts["press/observation"] == 4 * 6 and counts["press/bhf_command"] == 4 * 5
+    assert counts["/press/observation"] == 4 * 6 and counts["/press/bhf_command"] == 4 * 5
 
 
 def test_bad_input_is_rejected_and_loses_nothing(tmp_path):

@@ -5,10 +5,10 @@ import json
 
 import numpy as np
 import pytest
-
-from morl_control.log import EpisodeLogWriter
-from morl_control.log.replay import main
 from test_episode_log import make_episode
+
+from morl_control.log import PART_METADATA, EpisodeLogWriter, find_run_files, part_path, read_run
+from morl_control.log.replay import main
 
 
 def write_two_task_log(path, n_per_task=30):
@@ -55,3 +55,30 @@ def test_replay_reports_unusable_inputs_without_a_traceback(tmp_path, capsys):
     assert "does not exist" in captured.err and "Traceback" not in captured.err
     with pytest.raises(SystemExit):
         main([str(junk), "--bin", "0"])
+
+
+def test_join_from_the_first_name_finds_every_part_and_restart_file_in_order(tmp_path, capsys):
+    first = tmp_path / "run.mcap"
+    rng = np.random.default_rng(4)
+    layout = [  # (file, run, part index, episodes): as the agent names them across two restarts
+        (first, "run.mcap", 0, range(0, 5)), (part_path(first, 1), "run.mcap", 1, range(5, 10)),
+        (tmp_path / "run.1.mcap", "run.1.mcap", 0, range(10, 13)),
+        (tmp_path / "run.1.part001.mcap", "run.1.mcap", 1, range(13, 15)),
+        (tmp_path / "run.2.mcap", "run.2.mcap", 0, range(15, 18)),
+        (tmp_path / "run.10.mcap", "run.10.mcap", 0, range(18, 20)),
+    ]
+    for path, run, index, episodes in layout:
+        with EpisodeLogWriter(path, metadata={PART_METADATA: {"run": run, "part_index": index}}, fsync=False) as log:
+            for e in episodes:
+                log.write_episode(make_episode(e, rng))
+    (tmp_path / "run.mcap.unfinished").write_bytes(b"kept by a repair")  # not a part of the run
+    (tmp_path / "runway.mcap").write_bytes(b"another run")
+    assert find_run_files(first) == [path for path, *_ in layout]
+    joined = read_run(first)
+    assert [e.episode for e in joined.episodes] == list(range(20))
+    assert joined.recovery.problems == []  # restart files are the same run; parts consecutive per file
+    assert main(["--join", str(first), "--no-figures"]) == 0
+    out = capsys.readouterr().out
+    assert ("joined 6 file(s): run.mcap, run.part001.mcap, run.1.mcap, run.1.part001.mcap, run.2.mcap, "
+            "run.10.mcap") in out
+    assert "in total (6 files): 20 complete episodes, all finished cleanly" in out

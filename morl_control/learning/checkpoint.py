@@ -5,10 +5,15 @@ weights, counters, normalizer, random generator states), one JSON string of call
 agent keeps its log lineage there) and a SHA-256 digest over all of it. It is read with
 ``weights_only=True``, so no pickled code is ever executed; anything that is not our format, of another
 version, or whose content does not match its digest (tampered, bit rot) raises CheckpointError.
+
+Writes are atomic: the bytes go to a temporary file in the same folder, are fsynced, and replace the old
+checkpoint by one rename, so a crash or a full disk leaves the previous checkpoint intact; a write the
+system refuses raises CheckpointWriteError in words (``no space left on device``).
 """
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import tempfile
@@ -24,6 +29,17 @@ FORMAT_VERSION = 2  # 2: content digest and caller extra data
 
 class CheckpointError(ValueError):
     """A checkpoint file that is missing, corrupt, foreign, or of an unsupported version."""
+
+
+class CheckpointWriteError(CheckpointError):
+    """The system refused to write a checkpoint (a full disk, an I/O error, no permission); ``path`` and
+    ``errno`` say where and why, the message says it in words. The previous checkpoint is intact."""
+
+    def __init__(self, path: str | Path, exc: OSError) -> None:
+        words = os.strerror(exc.errno) if exc.errno else (exc.strerror or str(exc) or type(exc).__name__)
+        super().__init__(f"cannot write checkpoint {path}: {words[:1].lower() + words[1:]}")
+        self.path = str(path)
+        self.errno = exc.errno
 
 
 def payload_digest(payload: dict[str, Any]) -> str:
@@ -43,9 +59,10 @@ def payload_digest(payload: dict[str, Any]) -> str:
 
 
 def save_learner(learner, path: str | Path, extra: dict[str, Any] | None = None) -> None:
-    """Write ``learner`` (a BatchedMorlNfq) to ``path`` atomically (temp file + rename).
+    """Write ``learner`` (a BatchedMorlNfq) to ``path`` atomically (temp file + fsync + rename).
 
     ``extra`` is a JSON-serializable dict stored beside the learner (read back by :func:`load_checkpoint`).
+    Raises CheckpointWriteError when the file cannot be written; no temporary file is left behind.
     """
     path = Path(path)
     extra_json = json.dumps(extra or {})
@@ -84,15 +101,41 @@ def save_learner(learner, path: str | Path, extra: dict[str, Any] | None = None)
         for t, theta in enumerate(models.thetas):
             payload[f"theta_{t}"] = theta.detach().clone()
     payload["digest"] = payload_digest(payload)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
+    buffer = io.BytesIO()  # torch's own file errors do not say which (``basic_ios::clear``): write the bytes here
+    torch.save(payload, buffer)
+    write_atomically(path, buffer.getbuffer())
+
+
+def write_atomically(path: str | Path, data: bytes | memoryview) -> None:
+    """``data`` as the new content of ``path``: temp file beside it, fsync, rename, fsync of the folder.
+    Raises CheckpointWriteError (the temp file removed, an existing ``path`` untouched)."""
+    path = Path(path)
+    tmp: str | None = None
     try:
-        torch.save(payload, tmp)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
+        tmp = None
+    except OSError as exc:
+        raise CheckpointWriteError(path, exc) from None
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+    try:  # the rename itself on disk; a folder that cannot be opened or synced only loses that guarantee
+        folder = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(folder)
+        finally:
+            os.close(folder)
+    except OSError:
+        pass
 
 
 def _require(condition: bool, path: Path, what: str) -> None:

@@ -1,10 +1,16 @@
-"""Runs split in parts: part file names, finding a run's files, merging their contents."""
+"""Runs split in files: part file names, finding a run's files, merging their contents.
+
+A run's files: the first file ``run.mcap``, its rotation parts ``run.part001.mcap``, ``run.part002.mcap``,
+...; after a restart the agent, never overwriting a record, logs to ``run.1.mcap`` (then ``run.2.mcap``,
+...), each with its own parts (``run.1.part001.mcap``).
+"""
 from __future__ import annotations
 
 import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import yaml
 
@@ -45,6 +51,28 @@ def find_parts(first: str | os.PathLike) -> list[Path]:
     return [first, *(path for _, path in sorted(parts))]
 
 
+def find_run_files(first: str | os.PathLike) -> list[Path]:
+    """Every file of the run whose first file is ``first``, in order: ``first`` and its parts, then each
+    restart file ``<stem>.N<suffix>`` (N = 1, 2, ... in numeric order) with its parts. Raises LogError
+    like :func:`find_parts`."""
+    files = find_parts(first)
+    first = Path(first)
+    pattern = re.compile(rf"^{re.escape(first.stem)}\.(\d+){re.escape(first.suffix)}$")
+    restarts = []
+    for candidate in first.parent.iterdir():
+        match = pattern.match(candidate.name)
+        if match and candidate.is_file():
+            restarts.append((int(match.group(1)), candidate))
+    for _, restart in sorted(restarts):
+        files.extend(find_parts(restart))
+    return files
+
+
+def _run_name(name: str) -> str:
+    """The run a restart file belongs to: ``run.2.mcap`` -> ``run.mcap``."""
+    return re.sub(r"\.\d+(\.[^.]+)$", r"\1", name)
+
+
 def part_info(contents: LogContents) -> dict[str, Any]:
     """The :data:`PART_METADATA` record of a log with its values parsed (``part_index`` an int, the
     ``carried_*`` weights floats); empty when the file has none (not written by the agent, or lost)."""
@@ -80,12 +108,20 @@ def merge_logs(parts: Sequence[LogContents]) -> LogContents:
         raise LogError("merge_logs needs at least one log")
     problems: list[str] = []
     infos = [part_info(c) for c in parts]
-    runs = {str(info["run"]) for info in infos if "run" in info}
+    runs = {_run_name(str(info["run"])) for info in infos if "run" in info}
     if len(runs) > 1:
         problems.append(f"the joined files name different runs: {sorted(runs)}")
-    known = [info["part_index"] for info in infos if isinstance(info.get("part_index"), int)]
-    if len(known) == len(parts) and len(runs) <= 1 and known != list(range(known[0], known[0] + len(known))):
-        problems.append(f"part indexes {known} are not consecutive: a part is missing or out of order")
+    if len(runs) <= 1 and all(isinstance(info.get("part_index"), int) for info in infos):
+        segments: list[list[int]] = []  # the parts of the first file, then of each restart file
+        previous: object = object()
+        for info in infos:
+            if info.get("run") != previous:
+                segments.append([])
+                previous = info.get("run")
+            segments[-1].append(info["part_index"])
+        for known in segments:
+            if known != list(range(known[0], known[0] + len(known))):
+                problems.append(f"part indexes {known} are not consecutive: a part is missing or out of order")
 
     discarded: dict[int, str] = {}
     for contents in parts:
@@ -136,19 +172,19 @@ def merge_logs(parts: Sequence[LogContents]) -> LogContents:
         weights_requests=sorted((r for c in parts for r in c.weights_requests), key=lambda r: r[0]),
         retrain_events=sorted((e for c in parts for e in c.retrain_events), key=lambda e: e.stamp_ns),
         status=[s for c in parts for s in c.status], metadata=metadata, recovery=total,
-        discarded=discarded, part_recoveries=reports)
+        discarded=discarded, part_recoveries=reports, namespace=parts[0].namespace)
 
 
 def read_run(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> LogContents:
-    """A whole (rotated) run as one :class:`LogContents`: ``paths`` is the run's first file (its
-    ``.partNNN`` files beside it are found with :func:`find_parts`) or an explicit list of files (a
-    first file in the list brings its parts along; files named twice are read once)."""
+    """A whole run as one :class:`LogContents`: ``paths`` is the run's first file (its parts and restart
+    files beside it are found with :func:`find_run_files`) or an explicit list of files (a first file in
+    the list brings its parts and restart files along; files named twice are read once)."""
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     files: list[Path] = []
     for path in paths:
         path = Path(path)
-        expanded = [path] if re.search(r"\.part\d{3,}$", path.stem) else find_parts(path)
+        expanded = [path] if re.search(r"\.part\d{3,}$", path.stem) else find_run_files(path)
         for item in expanded:
             if all(item.resolve() != seen.resolve() for seen in files):
                 files.append(item)

@@ -5,14 +5,16 @@ from __future__ import annotations
 import io
 import os
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
+import yaml
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_ros2.decoder import DecoderFactory
@@ -22,9 +24,12 @@ from morl_control.log.records import (
     _MAX_CHUNK_BYTES,
     DISCARDED_METADATA_PREFIX,
     FLOAT64_MULTI_ARRAY_DEFINITION,
+    LOST_METADATA_PREFIX,
     N_OBSERVATIONS,
     N_STAGES,
+    NAMESPACE_METADATA,
     OBSERVATION_VALUE_FIELDS,
+    REPAIR_METADATA,
     SCHEMA_NAME,
     EpisodeRecord,
     LogContents,
@@ -46,11 +51,14 @@ from morl_interfaces.topics import (
     TopicSpec,
 )
 
-_RECORD_TYPES = {
+_RUN_TOPICS = {ACTIVE_WEIGHTS.name, WEIGHTS.name, RETRAIN_EVENT.name, STATUS.name}  # not parts of an episode
+
+_RECORD_TYPES: dict[int, Any] = {
     Opcode.HEADER: Header, Opcode.FOOTER: Footer, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
-    Opcode.CHUNK: Chunk, Opcode.METADATA: Metadata, Opcode.DATA_END: DataEnd,
+    Opcode.CHUNK: Chunk, Opcode.METADATA: Metadata, Opcode.DATA_END: DataEnd, Opcode.ATTACHMENT: Attachment,
 }
-_MAGIC = b"\x89MCAP0\r\n"
+MAGIC = b"\x89MCAP0\r\n"
+_FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, CRC
 
 
 @dataclass
@@ -61,6 +69,10 @@ class _Scan:
     messages: list[tuple[Message, int]] = field(default_factory=list)  # with the file offset of its record
     lost_at: list[int] = field(default_factory=list)  # file offsets of dropped chunks / skipped bytes
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    header: Header | None = None
+    # the data section in file order: (offset, kind, item) with kind "chunk" (its messages), "message",
+    # "metadata", "attachment" or "lost" (the number of bytes dropped there)
+    items: list[tuple[int, str, Any]] = field(default_factory=list)
 
 
 def _parse_record(opcode: int, body: bytes) -> Any:
@@ -72,7 +84,8 @@ def _parse_record(opcode: int, body: bytes) -> Any:
 
 def _chunk_records(chunk: Chunk) -> list[Any]:
     if chunk.uncompressed_size > _MAX_CHUNK_BYTES or chunk.compression not in ("", "zstd", "lz4"):
-        raise ValueError(f"implausible chunk header (size {chunk.uncompressed_size}, compression {chunk.compression!r})")
+        raise ValueError(f"implausible chunk header (size {chunk.uncompressed_size}, "
+                         f"compression {chunk.compression!r})")
     if chunk.uncompressed_crc == 0:
         raise ValueError("chunk carries no CRC")
     return breakup_chunk(chunk, validate_crc=True)
@@ -83,11 +96,12 @@ def _scan_records(data: bytes, report: RecoveryReport) -> _Scan:
     chunk whose CRC checks out."""
     scan = _Scan()
     pos = 0
-    if data[:8] == _MAGIC:
+    if data[:8] == MAGIC:
         pos = 8
     else:
         report.problems.append("the file does not start with the MCAP magic bytes")
     size = len(data)
+    in_data = True  # before the DataEnd record: records after it are the summary's
 
     def take(record: Any, in_chunk: bool, offset: int) -> None:
         if isinstance(record, Schema):
@@ -98,8 +112,23 @@ def _scan_records(data: bytes, report: RecoveryReport) -> _Scan:
                 scan.channels[record.id] = record
         elif isinstance(record, Message):
             scan.messages.append((record, offset))
+            if in_chunk:
+                scan.items[-1][2].append(record)
+            else:
+                scan.items.append((offset, "message", record))
         elif isinstance(record, Metadata):
             scan.metadata[record.name] = dict(record.metadata)
+            scan.items.append((offset, "metadata", record))
+            if record.name.startswith(LOST_METADATA_PREFIX):  # a repaired copy: data was lost here
+                scan.lost_at.append(offset)
+        elif isinstance(record, Attachment):
+            scan.items.append((offset, "attachment", record))
+        elif isinstance(record, Header):
+            scan.header = record
+
+    def lose(offset: int, size: int) -> None:
+        scan.lost_at.append(offset)
+        scan.items.append((offset, "lost", size))
 
     def resync(start: int) -> int:
         """Offset of the next parseable chunk record at or after ``start`` (``size`` if none)."""
@@ -119,6 +148,7 @@ def _scan_records(data: bytes, report: RecoveryReport) -> _Scan:
         if size - pos < 9:
             report.truncated = True
             report.unreadable_bytes += size - pos
+            lose(pos, size - pos)
             break
         opcode = data[pos]
         (length,) = struct.unpack_from("<Q", data, pos + 1)
@@ -130,7 +160,7 @@ def _scan_records(data: bytes, report: RecoveryReport) -> _Scan:
             else:
                 report.problems.append(f"unparseable record at byte {pos}")
             report.unreadable_bytes += nxt - pos
-            scan.lost_at.append(pos)
+            lose(pos, nxt - pos)
             pos = nxt
             continue
         if opcode not in _RECORD_TYPES and opcode not in (Opcode.MESSAGE,):
@@ -142,13 +172,13 @@ def _scan_records(data: bytes, report: RecoveryReport) -> _Scan:
             if opcode == Opcode.CHUNK:
                 report.lost_chunks += 1
                 report.problems.append(f"damaged chunk at byte {pos} dropped ({type(exc).__name__})")
-                scan.lost_at.append(pos)
+                lose(pos, end - pos)
                 pos = end
             else:
                 nxt = resync(pos + 1)
                 report.problems.append(f"unparseable {Opcode(opcode).name} record at byte {pos}")
                 report.unreadable_bytes += nxt - pos
-                scan.lost_at.append(pos)
+                lose(pos, nxt - pos)
                 pos = nxt
             continue
         if isinstance(record, Chunk):
@@ -157,17 +187,20 @@ def _scan_records(data: bytes, report: RecoveryReport) -> _Scan:
             except Exception as exc:  # noqa: BLE001
                 report.lost_chunks += 1
                 report.problems.append(f"damaged chunk at byte {pos} dropped: {exc}")
-                scan.lost_at.append(pos)
+                lose(pos, end - pos)
                 pos = end
                 continue
+            scan.items.append((pos, "chunk", []))
             for item in inner:
                 take(item, True, pos)
+        elif isinstance(record, DataEnd):
+            in_data = False
         elif isinstance(record, Footer):
-            report.finished = data[end:end + 8] == _MAGIC
+            report.finished = data[end:end + 8] == MAGIC
             if not report.finished:
                 report.problems.append("footer present but the closing magic bytes are missing or damaged")
             break
-        else:
+        elif in_data or isinstance(record, (Schema, Channel)):
             take(record, False, pos)
         pos = end
     table = scan.metadata.get(_CHANNELS_METADATA, {})
@@ -194,7 +227,34 @@ class _EpisodeParts:
                 and len(self.q) == N_STAGES and self.result is not None)
 
 
-def _decoded_messages(scan: _Scan, report: RecoveryReport) -> Iterator[tuple[TopicSpec, dict[str, float], int, int]]:
+def _namespace_of(scan: _Scan) -> str | None:
+    """The recorded namespace; else the one an absolute channel name implies; None for relative names."""
+    recorded = scan.metadata.get(NAMESPACE_METADATA, {}).get("namespace")
+    if recorded:
+        return recorded
+    topics = [c.topic for c in scan.channels.values()] + list(scan.channel_table.values())
+    for topic in topics:
+        for name in ALL_TOPICS:
+            if topic.endswith("/" + name) and topic.startswith("/"):
+                return topic[:-len(name) - 1] or "/"
+    return None
+
+
+def spec_for_topic(topic: str, namespace: str | None) -> TopicSpec | None:
+    """The topic spec a channel's name stands for: ``/cell1/press/observation`` in namespace ``/cell1``,
+    or a relative name as older logs recorded it (``press/observation``)."""
+    spec = ALL_TOPICS.get(topic)
+    if spec is not None:
+        return spec
+    if namespace is not None:
+        prefix = "/" if namespace == "/" else namespace + "/"
+        if topic.startswith(prefix):
+            return ALL_TOPICS.get(topic[len(prefix):])
+    return None
+
+
+def _decoded_messages(scan: _Scan, report: RecoveryReport,
+                      namespace: str | None) -> Iterator[tuple[TopicSpec, dict[str, float], int, int, Message]]:
     factory = DecoderFactory()
     fallback_schema = Schema(id=0, name=SCHEMA_NAME, encoding=SchemaEncoding.ROS2,
                              data=FLOAT64_MULTI_ARRAY_DEFINITION.encode())
@@ -202,7 +262,7 @@ def _decoded_messages(scan: _Scan, report: RecoveryReport) -> Iterator[tuple[Top
     for message, offset in sorted(scan.messages, key=lambda mo: (mo[0].log_time, mo[1], mo[0].sequence)):
         channel = scan.channels.get(message.channel_id)
         topic = channel.topic if channel is not None else scan.channel_table.get(message.channel_id)
-        spec = ALL_TOPICS.get(topic) if topic is not None else None
+        spec = spec_for_topic(topic, namespace) if topic is not None else None
         if spec is None:
             unknown_channels.add(message.channel_id)
             continue
@@ -210,14 +270,16 @@ def _decoded_messages(scan: _Scan, report: RecoveryReport) -> Iterator[tuple[Top
         if schema is None or schema.name != SCHEMA_NAME:
             schema = fallback_schema
         try:
-            decoded = factory.decoder_for(MessageEncoding.CDR, schema)(message.data)
+            decoder = factory.decoder_for(MessageEncoding.CDR, schema)
+            assert decoder is not None  # our schema is ros2msg, which mcap_ros2 decodes
+            decoded = decoder(message.data)
             values = spec.decode([d.label for d in decoded.layout.dim], list(decoded.data))
         except Exception as exc:  # noqa: BLE001 - MessageError or undecodable CDR
             report.invalid_messages += 1
             if report.invalid_messages <= 5:
                 report.problems.append(f"{topic}: message at {message.log_time} ns ignored: {exc}")
             continue
-        yield spec, values, message.log_time, offset
+        yield spec, values, message.log_time, offset, message
     if unknown_channels:
         report.problems.append(f"messages on unknown channel ids {sorted(unknown_channels)} ignored")
 
@@ -226,16 +288,52 @@ def read_log(path: str | os.PathLike) -> LogContents:
     """Rebuilds the episodes of one log. A damaged or truncated file is read as far as it is readable
     (see :attr:`LogContents.recovery`); only a missing or unreadable path raises :class:`LogError`."""
     path = Path(path)
+    return rebuild(read_bytes(path), path).contents
+
+
+def read_bytes(path: Path) -> bytes:
     try:
-        data = path.read_bytes()
+        return path.read_bytes()
     except FileNotFoundError:
         raise LogError(f"log {path} does not exist") from None
     except IsADirectoryError:
         raise LogError(f"log {path} is a directory, expected an .mcap file") from None
     except OSError as exc:
         raise LogError(f"cannot read log {path}: {exc.strerror or exc}") from None
+
+
+def is_finished(path: str | os.PathLike) -> bool:
+    """Whether the writer finished ``path`` (it ends with the footer and the closing magic bytes): a
+    cheap test that reads the last 37 bytes. False for a missing or unreadable file."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() < 2 * len(MAGIC) + _FOOTER_BYTES:
+                return False
+            f.seek(-(len(MAGIC) + _FOOTER_BYTES), os.SEEK_END)
+            tail = f.read()
+    except OSError:
+        return False
+    return (tail[-len(MAGIC):] == MAGIC and tail[0] == Opcode.FOOTER
+            and struct.unpack_from("<Q", tail, 1)[0] == _FOOTER_BYTES - 9)
+
+
+@dataclass
+class Rebuilt:
+    """What :func:`rebuild` found: the contents, the records and the messages that decoded, each with the
+    episode it belongs to (None for run-level topics)."""
+
+    contents: LogContents
+    scan: _Scan
+    decoded: dict[int, int | None]  # id(Message) -> episode
+
+
+def rebuild(data: bytes, path: Path) -> Rebuilt:
+    """:func:`read_log` on bytes already read."""
     report = RecoveryReport(path=str(path), file_size=len(data), finished=False)
     scan = _scan_records(data, report)
+    namespace = _namespace_of(scan)
+    decoded_episodes: dict[int, int | None] = {}
 
     parts: dict[int, _EpisodeParts] = {}
     weights_changes: list[WeightsChange] = []
@@ -256,7 +354,8 @@ def read_log(path: str | os.PathLike) -> LogContents:
             table[key] = value
 
     change_offsets: dict[int, int] = {}  # id(WeightsChange) -> file offset
-    for spec, v, stamp, offset in _decoded_messages(scan, report):
+    for spec, v, stamp, offset, message in _decoded_messages(scan, report, namespace):
+        decoded_episodes[id(message)] = int(v["episode"]) if "episode" in v and spec.name not in _RUN_TOPICS else None
         if spec is OBSERVATION:
             if v["stage"] > N_STAGES:
                 report.invalid_messages += 1
@@ -299,6 +398,13 @@ def read_log(path: str | os.PathLike) -> LogContents:
             except ValueError:
                 report.problems.append(f"metadata record {name!r} does not name an episode")
     report.discarded_episodes = sorted(discarded)
+    repair = scan.metadata.get(REPAIR_METADATA)
+    if repair is not None:
+        report.repaired_from = repair.get("source", "?")
+        try:
+            report.incomplete_episodes.extend(int(e) for e in yaml.safe_load(repair.get("dropped_episodes", "[]")))
+        except (yaml.YAMLError, TypeError, ValueError):
+            report.problems.append(f"metadata record {REPAIR_METADATA!r} lists no episode ids")
     episodes: list[EpisodeRecord] = []
     unknown_weights = 0
     for ep in sorted(parts):
@@ -333,11 +439,14 @@ def read_log(path: str | os.PathLike) -> LogContents:
             start_ns=p.first_ns, end_ns=p.last_ns,
         ))
     report.complete_episodes = len(episodes)
+    report.incomplete_episodes.sort()
     if unknown_weights:
         report.problems.append(f"weights in force unknown (NaN) for {unknown_weights} episode(s) that follow "
                                "damaged data, which may have held a weights change")
-    return LogContents(path=str(path), episodes=episodes, weights_changes=weights_changes,
-                       weights_requests=weights_requests, retrain_events=retrains, status=status,
-                       metadata={k: v for k, v in scan.metadata.items()
-                                 if k != _CHANNELS_METADATA and not k.startswith(DISCARDED_METADATA_PREFIX)},
-                       recovery=report, discarded=discarded)
+    contents = LogContents(
+        path=str(path), episodes=episodes, weights_changes=weights_changes, weights_requests=weights_requests,
+        retrain_events=retrains, status=status,
+        metadata={k: v for k, v in scan.metadata.items() if k != _CHANNELS_METADATA
+                  and not k.startswith((DISCARDED_METADATA_PREFIX, LOST_METADATA_PREFIX))},
+        recovery=report, discarded=discarded, namespace=namespace)
+    return Rebuilt(contents, scan, decoded_episodes)

@@ -9,12 +9,15 @@ File layout (plain MCAP, readable by rosbag2, Foxglove, ``rosbags`` and ``mcap``
 - one zstd chunk per episode, with a CRC: :meth:`EpisodeLogWriter.end_episode` closes the chunk and
   flushes it to disk, so a crash loses at most the episode in progress, and a damaged chunk is
   detected (CRC) and dropped instead of yielding wrong numbers.
+- topics recorded by their absolute names, as rosbag2 does: ``/press/observation`` in the root
+  namespace, ``/cell1/press/observation`` for a cell run in ``/cell1`` (metadata ``morl_control.namespace``).
 - run-level metadata (versions, config, variant, channel table) as MCAP metadata records.
 """
 from __future__ import annotations
 
+import os
+import re
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import yaml
@@ -98,6 +101,15 @@ TOPIC_QOS: dict[str, tuple[str, int, str, str]] = {
 _INFINITE_DURATION = {"sec": 9223372036, "nsec": 854775807}
 _EVENT_TOPICS = {WEIGHTS.name, ACTIVE_WEIGHTS.name, RETRAIN_EVENT.name}
 _CHANNELS_METADATA = "morl_control.channels"
+NAMESPACE_METADATA = "morl_control.namespace"
+"""Metadata record ``{"namespace": "/cell1"}``: the ROS namespace the run's topics were recorded in."""
+REPAIR_METADATA = "morl_control.repair"
+"""Metadata record of a repaired copy: ``source`` (the unfinished original's file name), the original's
+``file_size``, ``dropped_episodes`` (incomplete, their messages left out), ``lost_chunks``,
+``unreadable_bytes``, ``truncated``."""
+LOST_METADATA_PREFIX = "morl_control.lost."
+"""Metadata record a repair writes where the original had damaged bytes: readers treat its position as a
+place where data was lost (a weights change there may be missing)."""
 DISCARDED_METADATA_PREFIX = "morl_control.discarded."
 """Metadata record ``<prefix><episode>`` = {"episode", "reason"}: the agent will never learn from that
 episode (timed out, interrupted by a crash, joined mid-way); the reader leaves it out of ``episodes``."""
@@ -112,6 +124,49 @@ _MAX_CHUNK_BYTES = 256 * 2**20  # no chunk of ours comes near; a larger size fie
 
 class LogError(ValueError):
     """A log that cannot be written or opened as asked (the message names what is wrong)."""
+
+
+class LogWriteError(LogError):
+    """The operating system refused a write, flush, fsync, open or close of a log file (a full disk,
+    an I/O error, no permission). ``path`` and ``errno`` say where and why; the message says it in words
+    (``cannot write log run.mcap: no space left on device``)."""
+
+    def __init__(self, message: str, path: str | os.PathLike, errno: int | None = None) -> None:
+        super().__init__(message)
+        self.path = str(path)
+        self.errno = errno
+
+    @classmethod
+    def from_os_error(cls, path: str | os.PathLike, exc: OSError, doing: str = "write") -> LogWriteError:
+        return cls(f"cannot {doing} log {path}: {os_error_words(exc)}", path, exc.errno)
+
+
+def os_error_words(exc: OSError) -> str:
+    """``no space left on device`` for ENOSPC: the system's own words, lower case."""
+    words = os.strerror(exc.errno) if exc.errno else (exc.strerror or str(exc) or type(exc).__name__)
+    return words[:1].lower() + words[1:]
+
+
+_NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def normalize_namespace(namespace: str) -> str:
+    """A ROS namespace in its absolute form: ``"cell1"`` and ``"/cell1/"`` give ``"/cell1"``, ``""`` and
+    ``"/"`` give ``"/"``. Raises LogError for a name ROS would refuse."""
+    if not isinstance(namespace, str):
+        raise LogError(f"namespace must be a string, got {namespace!r}")
+    text = namespace.strip().strip("/")
+    tokens = text.split("/") if text else []
+    if any(not _NAME_TOKEN.fullmatch(t) for t in tokens):
+        raise LogError(f"namespace {namespace!r} is not a valid ROS namespace (tokens of letters, digits and "
+                       "underscores, not starting with a digit, separated by single '/')")
+    return "/" + "/".join(tokens)
+
+
+def topic_name(namespace: str, relative: str) -> str:
+    """The absolute topic name of ``relative`` (e.g. ``press/observation``) in ``namespace``."""
+    namespace = normalize_namespace(namespace)
+    return f"/{relative}" if namespace == "/" else f"{namespace}/{relative}"
 
 
 def offered_qos_profiles_yaml(topic: str) -> str:
@@ -194,6 +249,7 @@ class RecoveryReport:
     truncated: bool = False  # the file ends inside a record
     discarded_episodes: list[int] = field(default_factory=list)  # marked by the agent (see LogContents)
     problems: list[str] = field(default_factory=list)
+    repaired_from: str = ""  # a repaired copy: the unfinished original's file name (incomplete_episodes are its)
 
     @property
     def damaged(self) -> bool:
@@ -203,6 +259,8 @@ class RecoveryReport:
     def summary(self) -> str:
         """One paragraph for a user: what was recovered and what was lost."""
         state = "finished cleanly" if self.finished else "NOT finished (writer killed or file cut off)"
+        if self.repaired_from:
+            state += f", repaired from {self.repaired_from}"
         lines = [f"{self.path}: {self.file_size} bytes, {state}; "
                  f"{self.complete_episodes} complete episodes recovered"]
         if self.incomplete_episodes:
@@ -241,6 +299,7 @@ class LogContents:
     recovery: RecoveryReport
     discarded: dict[int, str] = field(default_factory=dict)  # episode -> why the agent discarded it
     part_recoveries: list[RecoveryReport] = field(default_factory=list)  # per file, when joined (merge_logs)
+    namespace: str | None = None  # ROS namespace of the topics; None for a log of relative topic names
 
     def episode(self, episode_id: int) -> EpisodeRecord:
         """The complete episode ``episode_id``; KeyError when it is not in the log."""
@@ -267,7 +326,7 @@ def episode_messages(record: EpisodeRecord) -> list[tuple[TopicSpec, dict[str, f
     messages: list[tuple[TopicSpec, dict[str, float]]] = []
     for k in range(N_OBSERVATIONS):
         messages.append((OBSERVATION, {"episode": ep, "stage": k,
-                                       **dict(zip(OBSERVATION_VALUE_FIELDS, obs[k].tolist()))}))
+                                       **dict(zip(OBSERVATION_VALUE_FIELDS, obs[k].tolist(), strict=True))}))
         if k < N_STAGES:
             messages.append((BHF_COMMAND, {"episode": ep, "stage": k, "bhf_kN": float(record.bhf_kN[k])}))
             messages.append((Q_ESTIMATE, {

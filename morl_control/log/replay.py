@@ -3,24 +3,29 @@ recovered, print the per-task summary table and write the paper's Fig. 3 and Fig
 
     morl-replay run.mcap [more.mcap ...] [--out DIR] [--bin 250] [--marker-every N --window N]
                 [--reward-scale 10] [--summary-json PATH] [--no-figures]
-    morl-replay --join run.mcap [...]     # one rotated run: run.mcap + run.part001.mcap + ... as one
+    morl-replay --join run.mcap [...]     # one run: run.mcap, its parts and restart files, as one
+    morl-replay --repair run.mcap [...]   # finish unfinished logs so that every MCAP reader opens them
 
 Without ``--join`` every file is its own run. With ``--join`` the files are one run: each first file
-brings its ``<stem>.partNNN.mcap`` parts from beside it (listing parts too is fine, each is read once);
-episodes are merged by id (:func:`morl_control.log.merge_logs`); the recovery is reported per
-file and in total.
+brings its parts (``<stem>.partNNN.mcap``) and the restart files (``<stem>.N.mcap`` and their parts)
+from beside it (listing them too is fine, each is read once); the files joined are named; episodes are
+merged by id (:func:`morl_control.log.merge_logs`); the recovery is reported per file and in total.
 
-Exit status: 0 when every log gave at least one complete episode, 1 otherwise (the reason is printed).
+``--repair`` writes a finished copy of each unfinished log under its name (the original kept as
+``<name>.unfinished``, :func:`morl_control.log.repair_log`); with ``--join`` every file of the run.
+
+Exit status: 0 when every log gave at least one complete episode (``--repair``: every file is finished),
+1 otherwise (the reason is printed); 2 with one line when a file cannot be repaired.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
-from morl_control.log import LogContents, LogError, read_log, read_run
+from morl_control.log import LogContents, LogError, find_run_files, read_log, read_run, repair_log
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,8 +48,38 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-figures", action="store_true", help="only print the summary")
     parser.add_argument("--join", action="store_true",
                         help="read the files as one rotated run: each first file brings its <stem>.partNNN "
-                             "parts; episodes merged by id, recovery per file and in total")
+                             "parts and its restart files (<stem>.N); episodes merged by id, recovery per file "
+                             "and in total")
+    parser.add_argument("--repair", action="store_true",
+                        help="finish unfinished logs (killed writer, full disk) so that standard MCAP readers "
+                             "open them; the original is kept as <name>.unfinished")
     return parser
+
+
+def _repair(paths: Sequence[Path], join: bool) -> int:
+    try:
+        files: list[Path] = []
+        for path in paths:
+            for item in (find_run_files(path) if join and path.is_file() else [path]):
+                if item not in files:
+                    files.append(item)
+        for path in files:
+            before = path.stat() if path.exists() else None
+            contents = read_log(repair_log(path))
+            report = contents.recovery
+            after = path.stat()
+            if before is not None and (before.st_ino, before.st_mtime_ns) == (after.st_ino, after.st_mtime_ns):
+                earlier = f", repaired earlier from {report.repaired_from}" if report.repaired_from else ""
+                print(f"{path}: finished, nothing to repair ({report.complete_episodes} complete episodes{earlier})")
+                continue
+            dropped = (f", {len(report.incomplete_episodes)} incomplete episode(s) left out"
+                       if report.incomplete_episodes else "")
+            print(f"{path}: repaired, {report.complete_episodes} complete episodes{dropped}; "
+                  f"the unfinished original is kept as {path.with_name(report.repaired_from)}")
+    except (LogError, OSError) as exc:
+        print(f"morl-replay: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def _positive(parser: argparse.ArgumentParser, name: str, value: float | None) -> None:
@@ -57,6 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     for name in ("bin_size", "marker_every", "window", "reward_scale"):
         _positive(parser, "--" + name.replace("_", "-"), getattr(args, name))
+    if args.repair:
+        return _repair(args.logs, args.join)
     if not args.no_figures:  # matplotlib is slow to import: only when figures are wanted
         from morl_control.log.analysis import plot_expectation_deviation, plot_reward_trajectories
     from morl_control.log.analysis import EpisodeTable, format_summary_table, summaries_to_dict, task_summaries
@@ -67,7 +104,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.join:
         print("== joined run: " + " ".join(str(p) for p in args.logs))
         try:
-            runs.append((args.logs[0], read_run(args.logs)))
+            joined = read_run(args.logs)
+            files = list(joined.metadata.get("morl_control.joined", {}).values())
+            print(f"joined {len(files)} file(s): " + ", ".join(Path(f).name for f in files))
+            runs.append((args.logs[0], joined))
         except LogError as exc:
             print(f"error: {exc}", file=sys.stderr)
             status = 1
