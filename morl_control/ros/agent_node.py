@@ -22,6 +22,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, String
 
 from morl_control.agent.settings import (AGENT_PARAMETERS, WEIGHT_PARAMETERS, AgentConfigError, AgentSettings,
@@ -116,8 +117,17 @@ class AgentNode(Node):
 
     def _on_weights(self, msg: Float64MultiArray) -> None:
         values = self._decoded(WEIGHTS, msg, "weights")
-        if values is not None:
-            self.core.on_weights(values, source=self.weights_sub.topic_name)
+        if values is not None and self.core.on_weights(values, source=self.weights_sub.topic_name) is None:
+            self._sync_weight_parameters()
+
+    def _sync_weight_parameters(self) -> None:
+        """``ros2 param get`` shows the weights taken last, whichever way they came."""
+        weights = self.core.pending_weights
+        self._syncing = True
+        try:
+            self.set_parameters([Parameter(name, value=float(w)) for name, w in zip(WEIGHT_PARAMETERS, weights)])
+        finally:
+            self._syncing = False
 
     def _on_observation(self, msg: Float64MultiArray) -> None:
         received_ns = time.perf_counter_ns()
@@ -145,6 +155,8 @@ class AgentNode(Node):
         """``w_infeed`` / ``w_thickness`` reconfigure at the next episode boundary; the rest is read at
         start-up only (a change would silently not apply)."""
         changed = {p.name: p.value for p in params}
+        if getattr(self, "_syncing", False):
+            return SetParametersResult(successful=True)
         others = sorted(n for n in changed if n not in WEIGHT_PARAMETERS and not n.startswith(QOS_OVERRIDE_PREFIX)
                         and n != "use_sim_time")
         if others:
@@ -155,7 +167,8 @@ class AgentNode(Node):
         if self.core.verifier is not None:
             return SetParametersResult(successful=False, reason="this agent takes signed weights only "
                                                                 "(morl-reconfigure --key-file)")
-        weights = {n: changed.get(n, self.get_parameter(n).value) for n in WEIGHT_PARAMETERS}
+        latest = self.core.pending_weights if self.core.pending_weights is not None else self.core.weights
+        weights = {n: changed.get(n, latest[i]) for i, n in enumerate(WEIGHT_PARAMETERS)}
         problem = self.core.on_weights({n: float(v) for n, v in weights.items()}, source="parameters")
         return SetParametersResult(successful=problem is None, reason=problem or "")
 
