@@ -55,11 +55,19 @@ def qos_for(spec: TopicSpec) -> QoSProfile:
 
 
 def to_msg(spec: TopicSpec, values: Mapping[str, float]) -> Float64MultiArray:
-    """A ``Float64MultiArray`` with one labelled dimension per field of ``spec``.
+    """A ``Float64MultiArray`` with one labelled dimension per field of ``spec`` (and per optional
+    field, when ``values`` has them).
 
     Raises :class:`MessageError` when a field is missing or unknown.
     """
-    labels, data = spec.encode(values)
+    optional = [name for name in spec.optional_fields if name in values]
+    labels, data = spec.encode({k: v for k, v in values.items() if k not in optional})
+    if optional:  # e.g. the signature of morl/weights: all of them, after the required fields
+        if len(optional) != len(spec.optional_fields):
+            raise MessageError(f"{spec.name}: optional fields {list(spec.optional_fields)} go all together, "
+                               f"got only {optional}")
+        labels += list(spec.optional_fields)
+        data += [float(values[name]) for name in spec.optional_fields]
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=label, size=1, stride=1) for label in labels]
     msg.layout.data_offset = 0
