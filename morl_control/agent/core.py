@@ -111,9 +111,11 @@ class AgentCore:
                 self.learner.q_values(stage, np.zeros((1, 1, 4)))
             if settings.log_path is not None:
                 self.locks.append(StateFileLock(settings.log_path, settings.node))
+            self._repair_unfinished_logs([p.parent for p in (settings.log_path, replay_from) if p is not None])
             self.log = Logbook(settings.log_path, self._log_metadata(), settings.log_fsync,
                                settings.log_rotate_episodes, logger, on_part_change=self.save_checkpoint,
-                               weights=lambda: (float(self.weights[0]), float(self.weights[1])))
+                               weights=lambda: (float(self.weights[0]), float(self.weights[1])),
+                               namespace=namespace)
         except BaseException:
             self._release_locks()
             raise
@@ -153,6 +155,19 @@ class AgentCore:
         self.logger.info(f"resumed from {path}: {learner.episode_count} episodes, {learner.dataset_size} "
                          f"episodes in the sample set")
         return learner, (Path(extra["log_path"]) if extra.get("log_path") else None)
+
+    def _repair_unfinished_logs(self, folders: list[Path]) -> None:
+        """Logs left unfinished by a crash (kill -9, power loss, a full disk) get a finished copy, so that
+        standard readers open them; the original stays beside it as ``.unfinished``."""
+        from morl_control.log import repair_unfinished_logs
+
+        for folder in dict.fromkeys(folders):
+            if folder.is_dir():
+                repaired = repair_unfinished_logs(folder, on_error=lambda path, exc: self.logger.error(
+                    f"cannot repair the unfinished log {path}: {exc}"))
+                for path in repaired:
+                    self.logger.warning(f"finished the log {path} that a previous run left unfinished "
+                                        f"(original kept as {path.name}.unfinished)")
 
     def _log_metadata(self) -> dict[str, dict[str, Any]]:
         return {"agent": self.settings.metadata(), "learner": self.learner.config.to_dict(),

@@ -53,13 +53,15 @@ class Logbook:
 
     def __init__(self, path: Path | None, metadata: Mapping[str, Mapping[str, Any]], fsync: bool, rotate_every: int,
                  logger: Any, on_part_change: Callable[[], None] = lambda: None,
-                 weights: Callable[[], tuple[float, float]] = lambda: (float("nan"), float("nan"))):
+                 weights: Callable[[], tuple[float, float]] = lambda: (float("nan"), float("nan")),
+                 namespace: str = "/"):
         self.metadata = dict(metadata)
         self.fsync = fsync
         self.rotate_every = rotate_every
         self.logger = logger
         self.on_part_change = on_part_change
         self.weights = weights
+        self.namespace = namespace
         self.first_path: Path | None = None
         self.writer: EpisodeLogWriter | None = None
         self.draining: EpisodeLogWriter | None = None
@@ -161,7 +163,8 @@ class Logbook:
 
     # ------------------------------------------------------------------ internals
     def _open(self, path: Path, part: Mapping[str, Any]) -> EpisodeLogWriter:
-        return EpisodeLogWriter(path, metadata={**self.metadata, PART_METADATA: dict(part)}, fsync=self.fsync)
+        return EpisodeLogWriter(path, metadata={**self.metadata, PART_METADATA: dict(part)}, fsync=self.fsync,
+                                namespace=self.namespace)
 
     def _writer_for(self, episode: int) -> EpisodeLogWriter | None:
         return self.draining if episode in self.draining_episodes else self.writer
