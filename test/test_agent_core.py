@@ -295,3 +295,18 @@ def test_checkpoint_write_failure_is_reported_once_and_control_goes_on(tmp_path,
     assert h.logger.count("error", "no space left on device") == 1
     h.core.shutdown()  # does not raise
     monkeypatch.undo()
+
+
+def test_with_a_key_only_signed_fresh_weights_are_taken(tmp_path):
+    from morl_interfaces.signing import WeightsVerifier, sign_weights
+
+    key = b"k" * 32
+    h = Harness(tmp_path)
+    h.core.verifier = WeightsVerifier(key, clock=lambda: 1_000.0)
+    assert "unsigned" in h.core.on_weights({"w_infeed": 1e-6, "w_thickness": 1e6})
+    forged = sign_weights(b"x" * 32, 1.0, 9.0, sequence=5, stamp_ms=1_000_000)
+    assert h.core.on_weights(forged) is not None
+    signed = sign_weights(key, 3.0, 7.0, sequence=6, stamp_ms=1_000_000)
+    assert h.core.on_weights(signed) is None
+    assert h.core.on_weights(signed) is not None, "a replayed message is refused"
+    assert list(h.core.pending_weights) == [3.0, 7.0] and h.core.rejected_messages == 3

@@ -222,3 +222,22 @@ def test_restart_after_a_kill_mid_part_recovers_the_open_parts_episodes(ros_node
     assert agent.stop() == 0
     logs = find_parts(tmp_path / "a.mcap") + find_parts(tmp_path / "a.1.mcap")
     assert_memory_matches_logs(tmp_path / "agent.pt", logs)
+    assert (tmp_path / "a.part001.mcap.unfinished").exists(), "the killed part is kept beside its finished copy"
+    assert_standard_readers_open(tmp_path)
+
+
+def assert_standard_readers_open(folder: Path) -> None:
+    """Every .mcap of the folder opens in rosbags' AnyReader and in mcap's default (seeking) reader."""
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+
+    files = sorted(folder.glob("*.mcap"))
+    assert files
+    for path in files:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            assert reader.get_summary() is not None, path
+            assert sum(1 for _ in reader.iter_messages()) > 0, path
+        with AnyReader([path]) as bag:
+            assert any(c.topic.startswith("/") for c in bag.connections), path
+            assert sum(1 for _ in bag.messages()) > 0, path

@@ -10,7 +10,6 @@ SIGINT / SIGTERM: the core finishes the MCAP log and writes the checkpoint, exit
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import threading
@@ -28,6 +27,7 @@ from std_msgs.msg import Float64MultiArray, String
 from morl_control.agent.settings import (AGENT_PARAMETERS, WEIGHT_PARAMETERS, AgentConfigError, AgentSettings,
                                          bhf_levels_of, learner_parameters)
 from morl_control.agent.state_files import StateFileBusy
+from morl_interfaces.description import parse_press_description
 from morl_interfaces.ros_io import LATCHED_QOS as LATCHED_PROFILE
 from morl_interfaces.ros_io import from_msg, init_node_process, qos_for, to_msg
 from morl_interfaces.ros_qos import QOS_OVERRIDE_PREFIX, incompatible_qos_events, overridable
@@ -142,14 +142,11 @@ class AgentNode(Node):
 
     def _on_description(self, msg: String) -> None:
         try:
-            description = json.loads(msg.data)
-            if not isinstance(description, dict):
-                raise ValueError("not a JSON object")
-            self.core.check_press_description(description)
+            self.core.check_press_description(parse_press_description(msg.data))
         except AgentConfigError as exc:
             self.fatal = exc
-        except (ValueError, TypeError) as exc:
-            self.core._reject("press description", f"{exc}: {msg.data[:200]!r}")
+        except MessageError as exc:
+            self.core._reject("press description", str(exc))
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         """``w_infeed`` / ``w_thickness`` reconfigure at the next episode boundary; the rest is read at
