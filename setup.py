@@ -28,14 +28,21 @@ ALIASES = {
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["morl_control", "morl_control.*", "morl_interfaces", "morl_interfaces.*", "sim_node", "sim_node.*"]),
+    packages=find_packages(include=["morl_control", "morl_control.*", "morl_interfaces", "morl_interfaces.*",
+                                    "sim_node", "sim_node.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/config", glob("config/*.yaml")),
         ("share/" + PACKAGE + "/launch", glob("launch_scripts/*.py")),
     ],
-    install_requires=["setuptools", "numpy", "pyyaml"],
+    # Every runtime dependency; torch pinned as requirements.txt pins it (that version is a CPU wheel there).
+    # rclpy and std_msgs are the ROS 2 Jazzy wheels of requirements.txt (a colcon build takes them from the
+    # ROS install, package.xml).
+    install_requires=[
+        "setuptools", "torch==2.13.0", "numpy", "scipy", "pyyaml", "matplotlib", "tqdm", "mcap", "mcap-ros2-support",
+        "gymnasium==1.4.0", "pyarrow", "ros-jazzy-rclpy", "ros-jazzy-std-msgs",
+    ],
     extras_require={"ray": ["ray"], "mo": ["mo-gymnasium"]},
     zip_safe=True,
     maintainer="morl_control developers",
