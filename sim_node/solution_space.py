@@ -13,9 +13,10 @@ import argparse
 import csv
 import json
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -220,6 +221,21 @@ def save(space: SolutionSpace, out_dir: Path) -> dict[str, Path]:
     return {"npz": npz, "csv": csv_path}
 
 
+def friction_level_index(space: SolutionSpace, friction: float) -> int:
+    """Index of the configured friction level ``friction``; ValueError naming the levels when it is none."""
+    levels = space.friction_levels
+    li = int(np.argmin(np.abs(levels - friction))) if np.isfinite(friction) else -1
+    if li < 0 or abs(levels[li] - friction) > 1e-9:
+        raise ValueError(f"friction {friction:g} is not a friction level of the process; levels: "
+                         f"{', '.join(f'{mu:g}' for mu in levels)}")
+    return li
+
+
+def front_figure_name(friction: float) -> str:
+    """File name of the Fig. 2 PNG at one friction level."""
+    return f"solution_space_mu{friction:g}.png"
+
+
 def plot_front(space: SolutionSpace, path: Path, friction: float = 0.028) -> int:
     """Fig. 2 of the paper: solution space at one friction level, Pareto front in red. Returns its size."""
     import matplotlib
@@ -227,7 +243,7 @@ def plot_front(space: SolutionSpace, path: Path, friction: float = 0.028) -> int
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    li = int(np.argmin(np.abs(space.friction_levels - friction)))
+    li = friction_level_index(space, friction)
     r = space.rewards[li]
     front = pareto_mask(r)
     fig, ax = plt.subplots(figsize=(6, 5))
@@ -250,14 +266,15 @@ def summary(space: SolutionSpace) -> dict[str, Any]:
     for li, mu in enumerate(space.friction_levels):
         ok = ~space.failed[li]
         r = space.rewards[li]
-        row = {"friction": float(mu), "probability": float(space.friction_probabilities[li]),
-               "failed_fraction": float(1 - ok.mean()), "pareto_front_size": int(pareto_mask(r).sum()),
-               "pareto_front_distinct_points": int(len(np.unique(r[pareto_mask(r)], axis=0)))}
+        row: dict[str, Any] = {"friction": float(mu), "probability": float(space.friction_probabilities[li]),
+                              "failed_fraction": float(1 - ok.mean()), "pareto_front_size": int(pareto_mask(r).sum()),
+                              "pareto_front_distinct_points": int(len(np.unique(r[pareto_mask(r)], axis=0)))}
         if ok.any():
             row.update(
                 infeed_reward_range=[float(r[ok, 0].min()), float(r[ok, 0].max())],
                 thickness_reward_range=[float(r[ok, 1].min()), float(r[ok, 1].max())],
-                rim_draw_in_mm_range=[float(space.rim_draw_in_mm[li, ok].min()), float(space.rim_draw_in_mm[li, ok].max())],
+                rim_draw_in_mm_range=[float(space.rim_draw_in_mm[li, ok].min()),
+                                      float(space.rim_draw_in_mm[li, ok].max())],
                 min_thickness_mm_range=[float(space.min_thickness_mm[li, ok].min()),
                                         float(space.min_thickness_mm[li, ok].max())],
                 peak_punch_force_kN_max=float(space.peak_punch_force_N[li, ok].max() / 1e3))
@@ -272,7 +289,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="morl-solution-space", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/solution_space"), help="output directory")
     parser.add_argument("--config", type=Path, default=None, help="process config YAML (default: built-in)")
-    parser.add_argument("--friction", type=float, default=0.028, help="friction level of the figure")
+    parser.add_argument("--friction", type=float, default=0.028,
+                        help="friction level of the figure (one of the process's levels); names the PNG")
     parser.add_argument("--no-csv", action="store_true", help="skip the 168,070-row CSV")
     parser.add_argument("--samples", type=int, default=4000,
                         help="Monte Carlo episodes per estimate (feedback policy, friction prediction)")
@@ -282,6 +300,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except P.ConfigError as exc:
         print(f"morl-solution-space: {exc}", file=sys.stderr)
         return 2
+    if not np.any(np.abs(cfg.friction_levels - args.friction) <= 1e-9):
+        print(f"morl-solution-space: --friction {args.friction:g} is not a friction level of the process; levels: "
+              f"{', '.join(f'{mu:g}' for mu in cfg.friction_levels)}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     space = enumerate_solution_space(cfg)
     t_enum = time.perf_counter() - t0
@@ -290,7 +312,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.no_csv:
         np.savez_compressed(args.out / "solution_space.npz", schedules=space.schedules, rewards=space.rewards,
                             failed=space.failed, friction_levels=space.friction_levels)
-    front = plot_front(space, args.out / "solution_space_mu0.028.png", args.friction)
+    figure = front_figure_name(args.friction)
+    front = plot_front(space, args.out / figure, args.friction)
     table = oracle_table(space, feedback_samples=args.samples)
     table["friction_prediction"] = [friction_prediction_accuracy(space, k, samples=5 * args.samples)
                                     for k in (1, 2)]
@@ -306,8 +329,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for fp in table["friction_prediction"]:
         print(f"friction level from {fp['stages_observed']} stage(s) of observations: accuracy {fp['accuracy']:.2f} "
               f"(modal-level guess {fp['chance_modal_level']:.2f}), within one level {fp['within_one_level']:.2f}")
-    print(f"wrote {args.out}/: {', '.join(p.name for p in files.values())} oracle.json summary.json "
-          "solution_space_mu0.028.png")
+    print(f"wrote {args.out}/: {', '.join(p.name for p in files.values())} oracle.json summary.json {figure}")
     return 0
 
 

@@ -6,7 +6,11 @@
   95 % stratified-bootstrap intervals, and the greedy policy's H as a fraction of the oracle.
 - :func:`paired_difference_rows`: variant minus baseline on the same experiment (same weights,
   friction and noise draws), with bootstrap intervals.
-- :func:`plot_box_by_position` (Fig. 4); Fig. 3 and Fig. 5 come from :mod:`morl_control.log.analysis`.
+- :func:`plot_trajectories` (Fig. 3): one experiment's moving-average reward vector per task inside the
+  task's reachable set (all 7^5 schedules at the friction levels the task met), its Pareto front and the
+  H isolines of the task's weights, zoomed to the data.
+- :func:`plot_box_by_position` (Fig. 4), with the clairvoyant and best open-loop oracle as lines; Fig. 5
+  comes from :mod:`morl_control.log.analysis`.
 - :func:`evaluate_claims` and :func:`write_results_page`: the paper's qualitative claims, checked.
 """
 from __future__ import annotations
@@ -14,24 +18,40 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import Normalize  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 from scipy import stats  # noqa: E402
 
-from morl_control.log.analysis import EpisodeTable, plot_expectation_deviation, plot_reward_trajectories  # noqa: E402
+from morl_control.log.analysis import (  # noqa: E402
+    DEFAULT_REWARD_SCALE,
+    EpisodeTable,
+    auto_marker_spacing,
+    moving_average_markers,
+    plot_expectation_deviation,
+)
 from morl_control.study.experiment import N_STAGES, StudyConfig, StudyError, load_records  # noqa: E402
+from morl_interfaces.scalarization import harmonic_mean  # noqa: E402
 
 POSITION_NAMES = "abcdefghijklmnopqrstuvwxyz"
 BASELINE_COLOR = "tab:red"
 POSITION_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink")
 BOOTSTRAP_SAMPLES = 2000
+CLAIRVOYANT_STYLE: dict[str, Any] = {"color": "k", "linestyle": "--", "linewidth": 1.2}
+OPEN_LOOP_STYLE: dict[str, Any] = {"color": "0.35", "linestyle": ":", "linewidth": 1.6}
+REACHABLE_GRID = 0.01  # reward resolution of the drawn reachable set (distinct points only)
 
 
 def iqm(values: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -76,7 +96,7 @@ class StudyRun:
     run_dir: Path
 
     @classmethod
-    def load(cls, run_dir: str | Path) -> "StudyRun":
+    def load(cls, run_dir: str | Path) -> StudyRun:
         run_dir = Path(run_dir)
         config = StudyConfig.from_yaml(run_dir / "config.yaml")
         records = load_records(run_dir)
@@ -224,12 +244,141 @@ def differences_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
+# the solution space behind the figures
+
+
+def solution_space_of(process_config: Any) -> Any:
+    """``sim_node.solution_space.SolutionSpace`` of a process config: enumerated once per config and shared
+    with the study's oracle references (``morl_control.learning.evaluation``)."""
+    from morl_control.learning import evaluation
+
+    return evaluation._solution_space(json.dumps(process_config.to_dict(), sort_keys=True))
+
+
+def oracle_values(space: Any, weights: Any) -> dict[tuple[float, float], tuple[float, float]]:
+    """(clairvoyant, best open-loop) E_mu[H(R, w)] for every distinct weight vector in ``weights`` (n, 2)."""
+    from sim_node.solution_space import oracle_table
+
+    distinct = sorted({(float(a), float(b)) for a, b in np.asarray(weights, dtype=float).reshape(-1, 2)})
+    if not distinct:
+        return {}
+    rows = oracle_table(space, distinct, feedback_samples=2)["rows"]
+    return {w: (float(row["clairvoyant"]), float(row["open_loop"])) for w, row in zip(distinct, rows, strict=True)}
+
+
+def reachable_rewards(space: Any, friction: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Reward vectors of every schedule at the friction levels that ``friction`` (episode values) met,
+    as distinct points on a ``REACHABLE_GRID`` grid; and those levels. No friction: every level."""
+    levels = np.asarray(space.friction_levels, dtype=float)
+    mu = np.asarray(friction, dtype=float).ravel()
+    mu = np.unique(mu[np.isfinite(mu)])
+    index = np.unique(np.argmin(np.abs(levels[None, :] - mu[:, None]), axis=1)) if mu.size else np.arange(levels.size)
+    points = np.unique(np.round(space.rewards[index].reshape(-1, 2) / REACHABLE_GRID), axis=0) * REACHABLE_GRID
+    return points, levels[index]
+
+
+def _front_line(points: np.ndarray) -> np.ndarray:
+    from sim_node.solution_space import pareto_mask
+
+    front = points[pareto_mask(points)]
+    return front[np.argsort(front[:, 0])]
+
+
+def _zoom(points: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Axis limits around ``points`` (m, 2): their box with a margin, inside [0, scale]."""
+    low, high = points.min(0), points.max(0)
+    pad = np.maximum(0.15 * (high - low), 0.02 * scale)
+    return np.maximum(low - pad, 0.0), np.minimum(high + pad, scale)
+
+
+def _h_isolines(ax: Any, weights: np.ndarray, low: np.ndarray, high: np.ndarray) -> None:
+    gx, gy = np.meshgrid(np.linspace(max(low[0], 1e-3), high[0], 160), np.linspace(max(low[1], 1e-3), high[1], 160))
+    h = harmonic_mean(np.stack([gx, gy], axis=-1), weights)
+    levels = [v for v in MaxNLocator(6).tick_values(h.min(), h.max()) if h.min() < v < h.max()]
+    if levels:
+        contours = ax.contour(gx, gy, h, levels=levels, colors="0.45", linewidths=0.8, linestyles="--", zorder=2)
+        ax.clabel(contours, fmt=lambda v: f"H={v:g}", fontsize=7)
+
+
+def trajectories_figure(run: StudyRun, variant: str, experiment: int, space: Any, *, step: int | None = None,
+                        window: int | None = None, reward_scale: float = DEFAULT_REWARD_SCALE) -> Figure:
+    """Fig. 3 of one experiment: per task, the moving-average reward vector (a marker every ``step``
+    episodes, the mean over ``window``, colored by episode) over the task's reachable set (light gray),
+    its Pareto front (red) and the H(R, w) isolines of the task's weights; each panel zoomed to the
+    markers and the front's best point for the task."""
+    table = run.episode_table(variant, experiment)
+    auto_step, auto_window = auto_marker_spacing(table)
+    step, window = step or auto_step, window or auto_window
+    r = run.records
+    rows = (r["variant"] == variant) & (r["experiment"] == experiment)
+    tasks = table.task_ids()
+    cols = min(len(tasks), 2)
+    n_rows = math.ceil(len(tasks) / cols)
+    fig, axes = plt.subplots(n_rows, cols, figsize=(5.6 * cols, 4.6 * n_rows), squeeze=False)
+    norm = Normalize(vmin=int(table.episode.min()), vmax=max(int(table.episode.max()), 1))
+    markers = None
+    for ax, task in zip(axes.flat, tasks, strict=False):
+        in_task = table.task == task
+        weights = table.task_weights(task)
+        points, levels = reachable_rewards(space, r["friction"][rows & (r["task_position"] == task)])
+        front = _front_line(points)
+        positions, means = moving_average_markers(table.reward[in_task], step, window)
+        best = front[np.argmax(harmonic_mean(front, weights))]
+        low, high = _zoom(np.vstack([means, best[None]]), reward_scale)
+        ax.scatter(points[:, 0], points[:, 1], s=3, color="0.82", linewidths=0, rasterized=True, zorder=1,
+                   label=f"reachable set: {len(space.schedules)} schedules x {len(levels)} friction levels")
+        ax.plot(front[:, 0], front[:, 1], color="tab:red", linewidth=1.2, marker="o", markersize=2.5, zorder=2,
+                label="its Pareto front")
+        _h_isolines(ax, weights, low, high)
+        ax.plot(means[:, 0], means[:, 1], color="0.25", linewidth=0.7, zorder=3,
+                label=f"moving average over {window} episodes, marker every {step}")
+        markers = ax.scatter(means[:, 0], means[:, 1], c=table.episode[in_task][positions], cmap="viridis",
+                             norm=norm, s=40, edgecolors="k", linewidths=0.4, zorder=4)
+        ax.set_xlim(low[0], high[0])
+        ax.set_ylim(low[1], high[1])
+        ax.set_title(f"task {_position_name(int(task))}: w_infeed={weights[0]:g}, w_thickness={weights[1]:g}\n"
+                     f"{int(in_task.sum())} episodes, friction {levels.min():g}-{levels.max():g}", fontsize=9)
+        ax.set_xlabel("reward infeed (material efficiency)")
+        ax.set_ylabel("reward thickness")
+        ax.grid(alpha=0.2)
+    for ax in axes.flat[len(tasks):]:
+        ax.set_visible(False)
+    fig.suptitle(f"{variant}, experiment {experiment}: reward vector per task (moving average over {window} "
+                 f"episodes, a marker every {step})", fontsize=10, y=1.03)
+    if markers is not None:
+        fig.colorbar(markers, ax=axes.ravel().tolist(), label="episode", shrink=0.85)
+    handles, _ = axes.flat[0].get_legend_handles_labels()
+    handles.append(Line2D([], [], color="0.45", linewidth=0.8, linestyle="--",
+                          label="H(R, w) isolines, task's weights"))
+    fig.legend(handles=handles, fontsize=9, ncol=2, loc="upper center", bbox_to_anchor=(0.45, 0.0), frameon=False,
+               markerscale=2)
+    return fig
+
+
+def plot_trajectories(run: StudyRun, variant: str, experiment: int, path: str | Path, space: Any = None,
+                      **options: Any) -> Path:
+    """Write :func:`trajectories_figure` as a PNG; ``space`` defaults to the run's process."""
+    space = space if space is not None else solution_space_of(run.config.process_config())
+    return _save(trajectories_figure(run, variant, experiment, space, **options), path)
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
 # figure 4
 
 
-def plot_box_by_position(run: StudyRun, path: str | Path, variants: Sequence[str] | None = None) -> Path:
+def box_figure(run: StudyRun, variants: Sequence[str] | None = None, space: Any = None) -> Figure:
     """The paper's Fig. 4: per-episode H(R, w) as box plots by bin and task position (a-d), one panel
-    per variant, with the baseline (pooled over its tasks) as the red box of every bin."""
+    per variant, with the baseline (pooled over its tasks) as the red box of every bin. With ``space``
+    (a ``SolutionSpace``), the clairvoyant and best open-loop oracle E_mu[H], averaged over the
+    variant's episodes' weights, as horizontal lines."""
     r = run.records
     baseline = run.baseline
     variants = list(variants or [v for v in run.variants if v != baseline])
@@ -240,7 +389,9 @@ def plot_box_by_position(run: StudyRun, path: str | Path, variants: Sequence[str
                              squeeze=False, sharey=True)
     bins = r["task_episode"].astype(int) // run.config.bin_size
     width = 0.8 / (n_pos + 1)
-    for ax, variant in zip(axes[:, 0], variants):
+    weights = np.stack([r["w_infeed"], r["w_thickness"]], -1)
+    oracle = oracle_values(space, weights) if space is not None else {}
+    for ax, variant in zip(axes[:, 0], variants, strict=True):
         groups, positions, colors = [], [], []
         for b in range(n_bins):
             for p in range(n_pos):
@@ -254,23 +405,36 @@ def plot_box_by_position(run: StudyRun, path: str | Path, variants: Sequence[str
         keep = [i for i, g in enumerate(groups) if len(g)]
         boxes = ax.boxplot([groups[i] for i in keep], positions=[positions[i] for i in keep], widths=width * 0.85,
                            patch_artist=True, showfliers=False, medianprops={"color": "k"})
-        for patch, i in zip(boxes["boxes"], keep):
+        for patch, i in zip(boxes["boxes"], keep, strict=True):
             patch.set_facecolor(colors[i])
             patch.set_alpha(0.75)
+        if oracle:
+            mine = [(float(a), float(b)) for a, b in weights[r["variant"] == variant]]
+            ax.axhline(np.mean([oracle[w][0] for w in mine]), label="clairvoyant oracle", **CLAIRVOYANT_STYLE)
+            ax.axhline(np.mean([oracle[w][1] for w in mine]), label="best open-loop schedule", **OPEN_LOOP_STYLE)
         ax.set_xticks(range(n_bins), [f"episodes {run.bin_label(b)}" for b in range(n_bins)])
         ax.set_ylabel("H(R, w) per episode")
-        ax.set_title(f"{variant}: reward by task position (a-d){' vs baseline (red)' if baseline else ''}", fontsize=9)
+        ax.set_title(f"{variant}: reward by task position{' vs baseline' if baseline else ''}", fontsize=10)
         ax.grid(alpha=0.2, axis="y")
-    handles = [matplotlib.patches.Patch(color=POSITION_COLORS[p % len(POSITION_COLORS)], label=f"task {POSITION_NAMES[p]}")
-               for p in range(n_pos)]
+    handles: list[Any] = [Patch(color=POSITION_COLORS[p % len(POSITION_COLORS)], label=f"task {POSITION_NAMES[p]}")
+                          for p in range(n_pos)]
     if baseline is not None:
-        handles.append(matplotlib.patches.Patch(color=BASELINE_COLOR, label="baseline"))
-    axes[0, 0].legend(handles=handles, fontsize=7, ncol=len(handles), loc="lower right")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+        handles.append(Patch(color=BASELINE_COLOR, label="baseline (all its tasks)"))
+    if oracle:
+        handles += [Line2D([], [], label="clairvoyant oracle E[max H] (mean over the tasks' weights)",
+                           **CLAIRVOYANT_STYLE),
+                    Line2D([], [], label="best open-loop schedule max E[H]", **OPEN_LOOP_STYLE)]
+    fig.legend(handles=handles, fontsize=9, ncol=min(len(handles), 4), loc="upper center",
+               bbox_to_anchor=(0.5, 0.0), frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def plot_box_by_position(run: StudyRun, path: str | Path, variants: Sequence[str] | None = None,
+                         space: Any = None) -> Path:
+    """Write :func:`box_figure` as a PNG; ``space`` defaults to the run's process (for the oracle lines)."""
+    space = space if space is not None else solution_space_of(run.config.process_config())
+    return _save(box_figure(run, variants, space), path)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -315,7 +479,7 @@ def evaluate_claims(run: StudyRun, seed: int = 0) -> list[Claim]:
                 "paired difference task a - baseline (same weights and draws) per bin; confirmed when every "
                 "bin's 95 % CI lies below 0",
                 "; ".join(f"{run.bin_label(b)}: {d.mean():+.3f} {_fmt_ci(ci)}" for b, (d, ci) in
-                          enumerate(zip(diffs, cis))), all(ci[1] < 0 for ci in cis)))
+                          enumerate(zip(diffs, cis, strict=True))), all(ci[1] < 0 for ci in cis)))
             if m.shape[1] >= 3:
                 base_last = base[1][:, :, last]
                 q1 = float(np.nanpercentile(base_last, 25))
@@ -388,13 +552,15 @@ def write_results_page(run_dir: str | Path, out_dir: str | Path, command: str | 
         wall_s = timing["wall_s"]
         (out / "timing.json").write_text(json.dumps(timing, indent=1))
     cfg = run.config
+    space = solution_space_of(cfg.process_config())
     figures = {}
     if len([v for v in run.variants if v != run.baseline]):
-        figures["fig4"] = plot_box_by_position(run, out / "fig4_boxplots.png").name
+        figures["fig4"] = plot_box_by_position(run, out / "fig4_boxplots.png", space=space).name
     example = int(np.min(run.records["experiment"]))
     fig3_variant = "off_policy" if "off_policy" in run.variants else run.variants[0]
-    figures["fig3"] = plot_reward_trajectories(run.episode_table(fig3_variant, example), out / "fig3_trajectories.png",
-                                               title=f"{fig3_variant}, experiment {example}: moving-average reward").name
+    step, window = auto_marker_spacing(run.episode_table(fig3_variant, example))
+    figures["fig3"] = plot_trajectories(run, fig3_variant, example, out / "fig3_trajectories.png", space=space,
+                                        step=step, window=window).name
     fig5_variants = _update_variants(run) or [fig3_variant]
     tables = [run.episode_table(v, example) for v in fig5_variants]
     figures["fig5"] = _plot_deviation(tables, out / "fig5_expectation_deviation.png")
@@ -422,8 +588,15 @@ def write_results_page(run_dir: str | Path, out_dir: str | Path, command: str | 
         "",
         f"## The paper's claims ({n_conf} of {len(claims)} confirmed by this run)",
         "", claims_markdown(claims), "",
-        "## Fig. 4: reward by task position and bin", "", f"![Fig. 4]({figures.get('fig4', '')})", "",
-        f"## Fig. 3: one experiment ({fig3_variant}, experiment {example})", "", f"![Fig. 3]({figures['fig3']})", "",
+        "## Fig. 4: reward by task position and bin", "",
+        "Lines: the clairvoyant oracle (the best schedule for each friction, known in advance) and the best "
+        "open-loop schedule, E over friction of H, averaged over the tasks' weights.", "",
+        f"![Fig. 4]({figures.get('fig4', '')})", "",
+        f"## Fig. 3: one experiment ({fig3_variant}, experiment {example})", "",
+        f"Moving average of the reward vector over {window} episodes, a marker every {step}; gray: the rewards "
+        "of all 7^5 schedules at the friction levels the task met, red: their Pareto front, dashed: H isolines "
+        "of the task's weights.", "",
+        f"![Fig. 3]({figures['fig3']})", "",
         f"## Fig. 5: expectation deviation ({', '.join(fig5_variants)}, experiment {example})", "",
         f"![Fig. 5]({figures['fig5']})", "",
         "## Paired differences against the baseline", "", differences_markdown(differences), "",
