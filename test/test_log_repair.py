@@ -56,7 +56,9 @@ def test_a_log_cut_anywhere_repairs_into_a_file_standard_readers_open(tmp_path):
     path = tmp_path / "run.mcap"
     records, durable = write_run(path, 6)
     data = path.read_bytes()
-    cuts = sorted(set(np.linspace(10, len(data) - 1, 14).astype(int)) | {durable[1] - 3, durable[3], durable[-1] + 5})
+    random_cuts = np.random.default_rng(11).integers(9, len(data), size=8)
+    cuts = sorted(set(np.linspace(10, len(data) - 1, 10).astype(int)) | set(random_cuts.tolist())
+                  | {durable[1] - 3, durable[3], durable[-1] + 5})
     for cut in cuts:
         folder = tmp_path / f"cut{cut}"
         folder.mkdir()

@@ -10,6 +10,7 @@ writer's own :meth:`~EpisodeLogWriter.close` can finish, and the writer is *brok
 from __future__ import annotations
 
 import atexit
+import errno
 import math
 import os
 import platform
@@ -369,9 +370,7 @@ class EpisodeLogWriter:
         pending = self._pending
         try:
             with memoryview(pending.data) as view:
-                done = 0
-                while done < len(view):
-                    done += os.write(self._fd, view[done:])
+                _write_all(self._fd, view)
             if self._fsync:
                 os.fsync(self._fd)
         except OSError as exc:
@@ -398,13 +397,11 @@ class EpisodeLogWriter:
             data = _read_all(self._fd, self._durable_bytes)
             tail = summary_section(data)
             os.lseek(self._fd, self._durable_bytes, os.SEEK_SET)
-            done = 0
-            while done < len(tail):
-                done += os.write(self._fd, tail[done:])
+            _write_all(self._fd, memoryview(tail))
             if self._fsync:
                 os.fsync(self._fd)
             return True
-        except (OSError, LogError):
+        except Exception:  # noqa: BLE001 - closing never raises here; the file stays a clean prefix
             self._cut_back()
             return False
 
@@ -413,6 +410,15 @@ class EpisodeLogWriter:
             os.close(self._fd)
         except OSError:
             pass
+
+
+def _write_all(fd: int, view: memoryview) -> None:
+    done = 0
+    while done < len(view):
+        written = os.write(fd, view[done:])
+        if written <= 0:  # a file system that accepts nothing without saying why
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        done += written
 
 
 def _read_all(fd: int, size: int) -> bytes:
