@@ -278,6 +278,9 @@ def test_full_disk_keeps_control_and_counts_unlogged_episodes(tmp_path, monkeypa
     logged = read_run(tmp_path / "run.mcap").episodes
     assert [r.episode for r in logged] == [0, 3]
     assert h.core.learner.episode_count == len(logged) + h.core.unlogged_count
+    from morl_control.log import is_finished
+
+    assert all(is_finished(path) for path in tmp_path.glob("*.mcap")), "the failed part is finished afterwards"
 
 
 def test_checkpoint_write_failure_is_reported_once_and_control_goes_on(tmp_path, monkeypatch):

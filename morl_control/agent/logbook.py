@@ -14,7 +14,8 @@ import os
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from morl_control.log import PART_METADATA, ROTATION_METADATA, EpisodeLogWriter, LogError, part_path
+from morl_control.log import (PART_METADATA, ROTATION_METADATA, EpisodeLogWriter, LogError, is_finished, part_path,
+                              repair_log)
 from morl_interfaces.topics import TopicSpec
 
 OK, DEGRADED, OFF = "ok", "degraded", "off"
@@ -72,6 +73,7 @@ class Logbook:
         self.unlogged: set[int] = set()
         self.open_episodes: set[int] = set()  # begun in the current part, not ended yet
         self.failure: str | None = None
+        self.abandoned: list[Path] = []  # parts a failure left unfinished, finished once space returns
         if path is None:
             self.state = OFF
             return
@@ -158,6 +160,8 @@ class Logbook:
         for writer in (self.draining, self.writer):
             if writer is not None:
                 self._close_quietly(writer)
+        if self.abandoned:
+            self._finish_abandoned()
         self.draining = self.writer = None
         self.draining_episodes.clear()
 
@@ -254,6 +258,18 @@ class Logbook:
         self.on_part_change()
         self.logger.info(f"log resumed in {self.writer.path.name} from episode {next_episode} "
                          f"({len(self.unlogged)} episodes unlogged in the gap)")
+        self._finish_abandoned()
+
+    def _finish_abandoned(self) -> None:
+        """Give the parts a failure left unfinished their finished copy (the standard readers need it)."""
+        for path in list(self.abandoned):
+            try:
+                repair_log(path)
+            except (LogError, OSError) as exc:
+                self.logger.error(f"log part {path} stays unfinished for now: {describe_failure(exc)}")
+                continue
+            self.abandoned.remove(path)
+            self.logger.info(f"finished the log part {path.name} that the failure left open")
 
     def _close_quietly(self, writer: EpisodeLogWriter) -> None:
         try:
@@ -261,12 +277,15 @@ class Logbook:
         except (LogError, OSError) as exc:
             self.logger.error(f"log part {writer.path} left unfinished ({describe_failure(exc)}); "
                               f"`morl-replay --repair {writer.path}` makes it readable")
-            _remove_if_empty(writer.path)
+        if writer.path.exists() and not is_finished(writer.path) and not _remove_if_empty(writer.path):
+            self.abandoned.append(writer.path)
 
 
-def _remove_if_empty(path: Path) -> None:
+def _remove_if_empty(path: Path) -> bool:
     try:
         if path.stat().st_size == 0:
             os.remove(path)
+            return True
     except OSError:
         pass
+    return False
