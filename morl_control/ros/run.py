@@ -94,7 +94,10 @@ class RunSchedule:
             if not isinstance(data.get(key, default), str) or not data.get(key, default):
                 raise ScheduleError(f"{path}: {key} must be a file path, got {data.get(key)!r}")
             value = Path(data.get(key, default))
-            return value if value.is_absolute() else base / value
+            value = value if value.is_absolute() else base / value
+            if not value.is_file():
+                raise ScheduleError(f"{path}: {key} {value} does not exist")
+            return value
 
         seed = data.get("seed", 0)
         if not isinstance(seed, int):
@@ -174,15 +177,24 @@ class Launcher:
                 codes[name] = proc.wait(10)
         return codes
 
+    def exit_report(self, name: str, code: int) -> str:
+        """One line on a node that stopped early: its status and the last line of its log."""
+        log = self.out_dir / f"{name}.log"
+        try:
+            lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
+        except OSError:
+            lines = []
+        last = f": {lines[-1].strip()}" if lines else ""
+        return f"morl-run: {name} exited with status {code}{last} (log {log})"
+
     def run(self, timeout: float) -> int:
+        """Start the nodes, apply the schedule; ROS is initialised (``init_node_process``)."""
         import rclpy
-        from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Float64MultiArray
         from tqdm import tqdm
 
         from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 
-        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node("morl_run")
         signal.signal(signal.SIGINT, lambda *_: setattr(self, "stop_requested", True))
         signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
@@ -246,11 +258,11 @@ class Launcher:
                 press = self.processes["press"].poll()
                 agent = self.processes["agent"].poll()
                 if press is not None and press != 0:
-                    progress.write(f"press exited with status {press}; see {self.out_dir / 'press.log'}")
+                    progress.write(self.exit_report("press", press))
                     status = 1
                     break
                 if agent is not None:
-                    progress.write(f"agent exited with status {agent}; see {self.out_dir / 'agent.log'}")
+                    progress.write(self.exit_report("agent", agent))
                     status = 1
                     break
                 if press == 0 and agent_count["episodes"] >= total:
@@ -291,6 +303,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         schedule = RunSchedule(tuple(Task(t.w_infeed, t.w_thickness, args.episodes_per_task)
                                      for t in schedule.tasks), schedule.press_params, schedule.agent_params,
                                schedule.seed)
+    from morl_interfaces.ros_io import init_node_process
+
+    init_status = init_node_process("morl-run", ["morl-run"], build_parser())
+    if init_status is not None:
+        return init_status
     out_dir = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     out_dir.mkdir(parents=True, exist_ok=True)
     print(f"morl-run: {len(schedule.tasks)} tasks, {schedule.total_episodes} episodes, output in {out_dir}")

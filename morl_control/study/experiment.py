@@ -111,6 +111,8 @@ class StudyConfig:
     def __post_init__(self) -> None:
         from morl_control.learning.nfq import ConfigError, LearnerConfig
 
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise StudyConfigError(f"study config 'seed' must be a non-negative integer, got {self.seed!r}")
         ints = {"experiments": self.experiments, "tasks_per_sequence": self.tasks_per_sequence,
                 "episodes_per_task": self.episodes_per_task, "bin_size": self.bin_size,
                 "batch_size": self.batch_size, "workers": self.workers}
@@ -657,6 +659,8 @@ def _run_processes(data, units, run_dir, advance, workers: int) -> None:
                     advance(*messages.get(timeout=0.2))
                 except queue.Empty:
                     continue
+                except (EOFError, OSError):  # the manager is gone (a signal to the process group)
+                    return
 
         thread = threading.Thread(target=pump, daemon=True)
         thread.start()
