@@ -234,3 +234,37 @@ def test_node_started_without_a_discovery_range_stays_on_localhost():
     proc = subprocess.run(press_args("wait_for_agent_s:=0.3"), env=env, cwd=REPO, capture_output=True, text=True,
                           timeout=60)
     assert "discovery SUBNET (ROS_AUTOMATIC_DISCOVERY_RANGE)" in proc.stdout + proc.stderr
+
+
+SECURITY_FILES = ("identity_ca.cert.pem", "cert.pem", "key.pem", "permissions_ca.cert.pem", "governance.p7s",
+                  "permissions.p7s")
+
+
+def test_a_node_starts_with_an_sros2_enclave(tmp_path):
+    """SROS2 where the install has it (docs/security.md); the PyPI wheels lack the DDS security plugins."""
+    import shutil
+
+    probe_store = tmp_path / "probe"
+    (probe_store / "enclaves" / "probe").mkdir(parents=True)
+    for name in SECURITY_FILES:
+        (probe_store / "enclaves" / "probe" / name).write_text("placeholder\n")
+    secure = {"ROS_SECURITY_ENABLE": "true", "ROS_SECURITY_STRATEGY": "Enforce"}
+    probe = subprocess.run(
+        [sys.executable, "-c", "import rclpy; rclpy.init(args=['probe', '--ros-args', '--enclave', '/probe']); "
+                               "rclpy.create_node('probe')"],
+        env={**os.environ, **secure, "ROS_SECURITY_KEYSTORE": str(probe_store)}, capture_output=True, text=True,
+        timeout=60)
+    if "doesn't have the security libraries" in probe.stderr:
+        pytest.skip("this Fast DDS has no security plugins (the PyPI ROS wheels): SROS2 needs a full ROS install")
+    ros2 = shutil.which("ros2")
+    if ros2 is None or subprocess.run([ros2, "security", "--help"], capture_output=True).returncode != 0:
+        pytest.skip("the DDS library has security plugins, but sros2 (ros2 security) is not installed")
+    keystore = tmp_path / "keystore"
+    for verb in (["create_keystore", str(keystore)], ["create_enclave", str(keystore), "/morl_control/press"]):
+        created = subprocess.run([ros2, "security", *verb], capture_output=True, text=True, timeout=120)
+        assert created.returncode == 0, created.stdout + created.stderr
+    proc = subprocess.run(press_args("wait_for_agent_s:=0.5", "episodes:=1") + ["--enclave", "/morl_control/press"],
+                          env={**os.environ, **secure, "ROS_SECURITY_KEYSTORE": str(keystore)}, cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    output = proc.stdout + proc.stderr
+    assert proc.returncode == 1 and "press ready" in output and "no controller matched" in output, output
