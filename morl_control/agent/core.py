@@ -498,7 +498,8 @@ class AgentCore:
         try:
             save_learner(self.learner, self.checkpoint, extra=extra)  # temp file + rename: never half-written
         except Exception as exc:  # a full disk, an I/O error: control goes on, the next period retries
-            failure = f"cannot write checkpoint {self.checkpoint}: {describe_failure(exc)}"
+            failure = describe_failure(exc) if str(self.checkpoint) in str(exc) else \
+                f"cannot write checkpoint {self.checkpoint}: {describe_failure(exc)}"
             if failure != self.checkpoint_failure:
                 self.logger.error(f"{failure}; control goes on, the checkpoint is retried")
             self.checkpoint_failure = failure

@@ -24,9 +24,10 @@ OK, DEGRADED, OFF = "ok", "degraded", "off"
 def describe_failure(exc: BaseException) -> str:
     """A write failure in words: ENOSPC is named, as the operator will look for it."""
     code = getattr(exc, "errno", None) or getattr(getattr(exc, "__cause__", None), "errno", None)
+    text = str(exc)
     if code == errno.ENOSPC:
-        return f"no space left on device (ENOSPC): {exc}"
-    return str(exc)
+        return f"{text} (ENOSPC)" if "no space left on device" in text.lower() else f"no space left on device (ENOSPC): {text}"
+    return text
 
 
 def unused_run_path(path: Path) -> Path:
@@ -185,7 +186,8 @@ class Logbook:
 
     def _degrade(self, failed: EpisodeLogWriter, exc: BaseException) -> None:
         """A part could not be written: close what can be closed, mark what is open as unlogged."""
-        self.failure = f"cannot write the log {failed.path}: {describe_failure(exc)}"
+        self.failure = describe_failure(exc) if str(failed.path) in str(exc) else \
+            f"cannot write the log {failed.path}: {describe_failure(exc)}"
         if failed is self.draining:
             self.unlogged |= self.draining_episodes
             self.draining_episodes.clear()
