@@ -47,11 +47,11 @@ TOPIC_QOS: dict[str, QoSProfile] = {name: qos_profile(spec.qos) for name, spec i
 
 
 def qos_for(spec: TopicSpec) -> QoSProfile:
-    """The QoS profile of ``spec``'s topic (publisher and subscriber use the same one)."""
-    try:
-        return TOPIC_QOS[spec.name]
-    except KeyError:
-        raise MessageError(f"no QoS profile defined for topic {spec.name!r}") from None
+    """The QoS profile of ``spec``'s topic (publisher and subscriber use the same one); a new object on
+    every call, since rclpy's QoS overrides change the profile they are given."""
+    if spec.name not in TOPIC_QOS:
+        raise MessageError(f"no QoS profile defined for topic {spec.name!r}")
+    return qos_profile(ALL_TOPICS[spec.name].qos if spec.name in ALL_TOPICS else spec.qos)
 
 
 def to_msg(spec: TopicSpec, values: Mapping[str, float]) -> Float64MultiArray:

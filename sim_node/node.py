@@ -19,8 +19,10 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
 from morl_interfaces.description import press_description
-from morl_interfaces.ros_io import (LATCHED_QOS, SenderSubscription, discovery_summary, from_msg, init_node_process,
-                                    publisher_nodes, qos_for, to_msg)
+from morl_interfaces.ros_qos import QOS_OVERRIDE_PREFIX, overridable
+from morl_interfaces.ros_io import (SenderSubscription, discovery_summary, from_msg, init_node_process, publisher_nodes,
+                                    qos_for, qos_profile, to_msg)
+from morl_interfaces.topics import LATCHED_QOS as LATCHED_QOS_SPEC
 from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, PRESS_DESCRIPTION, STATUS, MessageError
 from sim_node.press import (BACKENDS, PRESS_PARAMETERS, Log, PressConfigError, PressProtocol, PressSettings, Publish,
                             deep_merge, nest_dotted)
@@ -43,10 +45,10 @@ class PressNode(Node):
                 self.declare_parameter(name, default)
         unknown = [name for name in self._parameters
                    if name not in PRESS_PARAMETERS and name not in ROS_BUILTIN_PARAMETERS
-                   and not name.startswith(PROCESS_PREFIX + ".")]
+                   and not name.startswith((PROCESS_PREFIX + ".", QOS_OVERRIDE_PREFIX))]
         if unknown:
             raise PressConfigError(f"unknown press parameters {sorted(unknown)}; known: "
-                                   f"{sorted(PRESS_PARAMETERS)} and {PROCESS_PREFIX}.*")
+                                   f"{sorted(PRESS_PARAMETERS)}, {PROCESS_PREFIX}.* and {QOS_OVERRIDE_PREFIX}*")
         values = {name: self.get_parameter(name).value for name in PRESS_PARAMETERS}
         overrides = nest_dotted({name: param.value for name, param
                                  in self.get_parameters_by_prefix(PROCESS_PREFIX).items()})
@@ -64,13 +66,17 @@ class PressNode(Node):
             raise PressConfigError(f"parameter backend must be one of {BACKENDS}, got {self.backend!r}")
         self.protocol = PressProtocol(self.settings, self.levels_kN, process)
 
-        self.observation_pub = self.create_publisher(Float64MultiArray, OBSERVATION.name, qos_for(OBSERVATION))
-        self.result_pub = self.create_publisher(Float64MultiArray, EPISODE_RESULT.name, qos_for(EPISODE_RESULT))
-        self.description_pub = self.create_publisher(String, PRESS_DESCRIPTION, LATCHED_QOS)
+        self.observation_pub = self.create_publisher(Float64MultiArray, OBSERVATION.name, qos_for(OBSERVATION),
+                                                     qos_overriding_options=overridable())
+        self.result_pub = self.create_publisher(Float64MultiArray, EPISODE_RESULT.name, qos_for(EPISODE_RESULT),
+                                                qos_overriding_options=overridable())
+        self.description_pub = self.create_publisher(String, PRESS_DESCRIPTION, qos_profile(LATCHED_QOS_SPEC),
+                                                     qos_overriding_options=overridable())
         self.description_pub.publish(String(data=press_description(self.levels_kN, self.get_fully_qualified_name())))
         self.command_sub = SenderSubscription(self, Float64MultiArray, BHF_COMMAND.name, self._on_command,
-                                              qos_for(BHF_COMMAND))
-        self.status_sub = self.create_subscription(Float64MultiArray, STATUS.name, self._on_status, qos_for(STATUS))
+                                              qos_for(BHF_COMMAND), qos_overriding_options=overridable())
+        self.status_sub = self.create_subscription(Float64MultiArray, STATUS.name, self._on_status, qos_for(STATUS),
+                                                   qos_overriding_options=overridable())
         self._topic_pubs = {OBSERVATION.name: self.observation_pub, EPISODE_RESULT.name: self.result_pub}
         first = self.settings.first_episode
         self.get_logger().info(
@@ -158,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     epilog += "\n".join(f"  {name:<20} {desc} (default {default!r})"
                         for name, (default, desc) in PRESS_PARAMETERS.items())
     epilog += f"\n  {PROCESS_PREFIX + '.*':<20} overrides of sim_node.process.ProcessConfig (noise, friction)"
+    epilog += (f"\n  {QOS_OVERRIDE_PREFIX + '<topic>.<publisher|subscription>.<policy>':<20} QoS overrides "
+               "(reliability, durability, history, depth)")
     return argparse.ArgumentParser(prog="press", description=__doc__.split("\n\n")[0], epilog=epilog,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
 

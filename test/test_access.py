@@ -39,14 +39,15 @@ class FakeAgent:
     """Answers each observation with ``agent_choice`` after ``delay_s`` (so a racing intruder is first);
     records every observation and result it sees. ``next_episode`` publishes a latched morl/status."""
 
-    def __init__(self, node, delay_s: float = 0.0, next_episode: int | None = None):
+    def __init__(self, node, delay_s: float = 0.0, next_episode: int | None = None, command_qos=None):
         self.node = node
         self.delay_s = delay_s
         self.observations: dict[tuple[int, int], dict] = {}
         self.results: dict[int, dict] = {}
         self.commanded: dict[tuple[int, int], float] = {}
         self._due: list[tuple[float, dict]] = []
-        self.command_pub = node.create_publisher(Float64MultiArray, BHF_COMMAND.name, qos_for(BHF_COMMAND))
+        self.command_pub = node.create_publisher(Float64MultiArray, BHF_COMMAND.name,
+                                                 command_qos or qos_for(BHF_COMMAND))
         node.create_subscription(Float64MultiArray, OBSERVATION.name, self._on_observation, qos_for(OBSERVATION))
         node.create_subscription(Float64MultiArray, EPISODE_RESULT.name, self._on_result, qos_for(EPISODE_RESULT))
         node.create_timer(0.005, self._flush)
@@ -220,6 +221,15 @@ def test_press_restarted_with_defaults_continues_from_the_agent_status(graph, sp
     assert "episodes from 37 (the agent's morl/status next_episode)" in press.output()
     assert parse_press_description(description[0]) == {"bhf_levels_kN": list(LEVELS), "n_stages": N_STAGES,
                                                         "node": "/press"}
+
+
+def test_the_command_subscription_takes_the_standard_qos_overrides(graph, spawn):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    agent = FakeAgent(graph("best_effort_agent"), command_qos=QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    press = spawn("press", press_args("episodes:=2", "qos_overrides./press/bhf_command.subscription.reliability:=best_effort"))
+    assert graph.spin_until(lambda: len(agent.results) >= 2, 40), press.output()[-2000:]
+    assert press.wait(20) == 0
 
 
 def test_node_started_without_a_discovery_range_stays_on_localhost():
