@@ -295,7 +295,7 @@ def test_checkpoint_write_failure_is_reported_once_and_control_goes_on(tmp_path,
     for episode in range(3):
         h.episode(episode)
     assert h.logger.count("error", "cannot write checkpoint") == 1
-    assert h.logger.count("error", "no space left on device") == 1
+    assert h.logger.count("error", "ENOSPC") == 1
     h.core.shutdown()  # does not raise
     monkeypatch.undo()
 
