@@ -74,7 +74,7 @@ def run_learner(learner: BatchedMorlNfq, mdp, n_episodes: int, record_q: bool = 
     for _ in range(n_episodes):
         qs = []
 
-        def policy(stage, rows):
+        def policy(stage, rows, qs=qs):  # this episode's list
             decision = BatchedMorlNfq.act(learner, stage, rows)  # batch API also on a MorlNfq
             qs.append(decision.q_vectors[0])
             return decision.actions

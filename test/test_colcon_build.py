@@ -51,7 +51,8 @@ def test_ros2_run_layout_is_installed(workspace):
 def test_installed_nodes_start(workspace, name):
     env = installed_env(workspace)
     executable = workspace / "install" / "morl_control" / "lib" / "morl_control" / name
-    run = subprocess.run([str(executable), "--help"], env=env, cwd=workspace, capture_output=True, text=True, timeout=60)
+    run = subprocess.run([str(executable), "--help"], env=env, cwd=workspace, capture_output=True, text=True,
+                         timeout=60)
     assert run.returncode == 0, run.stderr
     assert f"usage: {name}" in run.stdout and "ROS parameters" in run.stdout
     # The installed copy is what runs, not the editable checkout.

@@ -3,11 +3,16 @@ import numpy as np
 import pytest
 
 from morl_control.learning import evaluation
-from morl_control.learning.evaluation import (OracleReference, dataset_expectation_deviation, evaluate_greedy,
-                                     expectation_deviation)
+from morl_control.learning.evaluation import (
+    OracleReference,
+    dataset_expectation_deviation,
+    evaluate_greedy,
+    expectation_deviation,
+)
 from morl_control.learning.nfq import BatchedMorlNfq, LearnerConfig, MorlNfq
 from morl_control.learning.qfunction import LbfgsSettings
 from morl_interfaces.scalarization import WeightsError, harmonic_mean
+
 from synthetic_mdp import NORMALIZER, ConflictMdp, run_learner
 
 
@@ -38,7 +43,8 @@ def test_dataset_expectation_deviation_matches_models():
     d = dataset_expectation_deviation(learner)
     obs, actions, rewards = learner.dataset(0)
     q4 = learner.q_values(4, obs[None, :, 4])[0][np.arange(30), actions[:, 4]]
-    np.testing.assert_allclose(d[:, 4], harmonic_mean(q4, np.array([5.0, 5.0])) - harmonic_mean(rewards, np.array([5.0, 5.0])))
+    w = np.array([5.0, 5.0])
+    np.testing.assert_allclose(d[:, 4], harmonic_mean(q4, w) - harmonic_mean(rewards, w))
 
 
 def test_greedy_evaluation_of_untrained_learners_runs_the_lowest_bhf_on_common_friction():

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import shutil
 import stat
@@ -422,7 +421,7 @@ def _synthetic_rows() -> list[dict]:
     schedules = np.array([[a] * 5 for a in range(7)] * 2)
     friction = np.array([0.028] * 7 + [0.056] * 7)
     sim = simulate_schedules(schedules, friction)
-    for k, (sched, mu) in enumerate(zip(schedules, friction)):
+    for k, (sched, mu) in enumerate(zip(schedules, friction, strict=True)):
         row = {"run_id": f"r{k}", "kind": "constant", "friction": float(mu), "failed": bool(sim["failed"][k]),
                "message": ""}
         row.update({f"action_{s}": int(a) for s, a in enumerate(sched)})
@@ -543,7 +542,8 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
                          calibrated_path=tmp_path / "calibrated.yaml", pareto_sample=50, max_nfev=12, n_starts=1,
                          fit_kinds=("constant",), global_iterations=2)
     assert report["calibration"]["runs_used"] == len(rows) - len(rows[::5])
-    assert report["after"]["held_out"]["runs"] == len(rows[::5]) and "Held out" in (tmp_path / "out" / "validation.md").read_text()
+    assert report["after"]["held_out"]["runs"] == len(rows[::5])
+    assert "Held out" in (tmp_path / "out" / "validation.md").read_text()
     assert (tmp_path / "out" / "pareto_mu0.028.png").stat().st_size > 0
     assert "punch_force_N" in (tmp_path / "out" / "validation.md").read_text()
     before = report["before"]["errors"]["punch_force_N"]["mean_rel"]
@@ -626,8 +626,9 @@ def test_cli_reports_bad_input_and_exits_nonzero(tmp_path, capsys):
 
 # ------------------------------------------------------------------ the press's backend: fem
 def test_fem_process_serves_committed_fe_runs_like_the_fast_model(tmp_path):
-    from conftest import seed_fem_cache
     from sim_node.process import DeepDrawingProcess, ProcessConfig
+
+    from conftest import seed_fem_cache
 
     config, row = seed_fem_cache(tmp_path / "cache", "const3_mu0.028")
     quiet = ProcessConfig.from_dict({"noise": {"punch_force_fraction": 0, "blank_infeed_fraction": 0,

@@ -8,6 +8,7 @@ from morl_control.learning.evaluation import expectation_deviation
 from morl_control.learning.nfq import BatchedMorlNfq, ConfigError, EpisodeError, LearnerConfig, MorlNfq
 from morl_control.learning.qfunction import LbfgsSettings
 from morl_interfaces.scalarization import WeightsError, harmonic_mean
+
 from synthetic_mdp import NORMALIZER, ConflictMdp, MatchingMdp, run_learner
 
 SMALL = dict(hidden_layers=((5,), (10, 10), (20, 20), (20, 20), (20, 20)), lbfgs=LbfgsSettings(max_iter=60))
@@ -29,8 +30,8 @@ def test_both_update_modes_learn_the_optimal_policy(update):
     learner = MorlNfq(LearnerConfig(update=update, retrain_every=25, **SMALL), (5, 5), seed=1, normalizer=NORMALIZER)
     run_learner(learner, MatchingMdp(0), 250)
     value = greedy_value(learner, MatchingMdp(99))
-    random_value = float(harmonic_mean(MatchingMdp(98).run(lambda t, rows: np.random.default_rng(t).integers(0, 7, len(rows)),
-                                                            400)[2], np.array([5.0, 5.0])).mean())
+    random_rewards = MatchingMdp(98).run(lambda t, rows: np.random.default_rng(t).integers(0, 7, len(rows)), 400)[2]
+    random_value = float(harmonic_mean(random_rewards, np.array([5.0, 5.0])).mean())
     assert value >= 0.85 * MatchingMdp.optimal_value > random_value + 3.0, (value, random_value)
     # the greedy schedule is the known optimum for a revealed context
     obs = np.zeros((1, 4))
@@ -70,7 +71,7 @@ def test_batched_learners_equal_each_learner_alone(variant):
         contexts = [m.rng.integers(0, 2) for m in mdps]
         for t in range(5):
             actions[:, t] = batch.act(t, obs[:, t]).actions
-            for j, m in enumerate(mdps):
+            for j in range(len(mdps)):
                 obs[j, t + 1] = [10 + 10 * contexts[j], t + 1, 0, (actions[j, t] + 1) * 20]
         rewards[:, 0] = 10 - 0.4 * np.abs(actions - 3).sum(1)
         rewards[:, 1] = 10 - 0.2 * np.abs(actions - 1).sum(1)
@@ -98,7 +99,7 @@ def test_same_seed_same_results_and_different_seed_differs():
         return rewards, q, learner.models.thetas[2]
 
     a, b, c = run(7), run(7), run(8)
-    assert all(np.array_equal(x, y) for x, y in zip(a[:2], b[:2])) and torch.equal(a[2], b[2])
+    assert all(np.array_equal(x, y) for x, y in zip(a[:2], b[:2], strict=True)) and torch.equal(a[2], b[2])
     assert not torch.equal(a[2], c[2])
 
 
@@ -111,7 +112,7 @@ def test_reconfiguration_keeps_data_and_baseline_empties_it():
     thetas_before = [t.clone() for t in morl.models.thetas]
     assert morl.set_weights((1, 9)) and base.set_weights((1, 9))
     assert morl.dataset_size == 20 and morl.task_episode == 0 and morl.episode_count == 20
-    assert all(torch.equal(a, b) for a, b in zip(thetas_before, morl.models.thetas))
+    assert all(torch.equal(a, b) for a, b in zip(thetas_before, morl.models.thetas, strict=True))
     assert base.dataset_size == 0 and not base.models.trained[0]
     assert np.all(base.act(2, np.ones(4)).q_table == 0.0)
     # the same weights again are no new task
@@ -178,7 +179,7 @@ def test_checkpoint_round_trip_continues_identically(tmp_path):
     a = run_learner(learner, MatchingMdp(2), 20)
     b = run_learner(loaded, MatchingMdp(2), 20)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
-    assert all(torch.equal(x, y) for x, y in zip(learner.models.thetas, loaded.models.thetas))
+    assert all(torch.equal(x, y) for x, y in zip(learner.models.thetas, loaded.models.thetas, strict=True))
 
 
 def test_batched_checkpoint_round_trip(tmp_path):
@@ -244,7 +245,7 @@ def test_bad_episodes_raise_and_leave_data_unchanged(mutate, error, message):
         learner.record_episode(*mutate(*good))
     after = learner.dataset(0)
     assert learner.dataset_size == 1 and learner.episode_count == 1
-    assert all(np.array_equal(x, y) for x, y in zip(before, after))
+    assert all(np.array_equal(x, y) for x, y in zip(before, after, strict=True))
 
 
 @pytest.mark.parametrize("weights, message", [((np.nan, 1), "finite"), ((-1, 5), "non-negative"),
@@ -321,11 +322,12 @@ def test_retraining_in_small_prediction_and_fit_groups_changes_nothing(monkeypat
         obs, act, rew = episode()
         rng = np.random.default_rng(0)
         for _ in range(10):
-            batch.record_episodes(obs + rng.uniform(0, 1, (3, 6, 4)), rng.integers(0, 7, (3, 5)), rew + rng.uniform(0, 1, (3, 2)))
+            batch.record_episodes(obs + rng.uniform(0, 1, (3, 6, 4)), rng.integers(0, 7, (3, 5)),
+                                  rew + rng.uniform(0, 1, (3, 2)))
         batch.retrain()
         return batch.models.thetas, batch.q_values(2, obs[None, :5].repeat(3, 0))
 
     whole_thetas, whole_q = trained(1 << 16, 1 << 20)
     grouped_thetas, grouped_q = trained(7 * 90, 90)  # one learner per prediction and fit group
-    assert all(torch.equal(a, b) for a, b in zip(whole_thetas, grouped_thetas))
+    assert all(torch.equal(a, b) for a, b in zip(whole_thetas, grouped_thetas, strict=True))
     np.testing.assert_array_equal(whole_q, grouped_q)

@@ -3,8 +3,15 @@ import numpy as np
 import pytest
 import torch
 
-from morl_control.learning.qfunction import (LbfgsSettings, MaskedMseEvaluator, NetworkSpec, fit_lbfgs_batched, forward,
-                                    init_parameters, masked_mse)
+from morl_control.learning.qfunction import (
+    LbfgsSettings,
+    MaskedMseEvaluator,
+    NetworkSpec,
+    fit_lbfgs_batched,
+    forward,
+    init_parameters,
+    masked_mse,
+)
 
 SPEC = NetworkSpec(5, (20, 20), 2)
 
@@ -55,8 +62,8 @@ def test_batched_fit_equals_each_learner_fitted_alone():
                                   settings)
         assert int(alone.iterations[0]) == int(batch.iterations[j])
         torch.testing.assert_close(alone.theta[0], batch.theta[j], rtol=1e-4, atol=1e-5)
-        torch.testing.assert_close(forward(SPEC, alone.theta, x[j:j + 1]), forward(SPEC, batch.theta[j:j + 1], x[j:j + 1]),
-                                   rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(forward(SPEC, alone.theta, x[j:j + 1]),
+                                   forward(SPEC, batch.theta[j:j + 1], x[j:j + 1]), rtol=1e-4, atol=1e-5)
 
 
 def test_fit_reaches_low_loss_like_torch_lbfgs_reference():

@@ -33,10 +33,10 @@ def greedy(learner: MorlNfq, seed: int = 5) -> list[int]:
 
 
 def assert_same_models(a: MorlNfq, b: MorlNfq) -> None:
-    for ta, tb in zip(a.models.thetas, b.models.thetas):
+    for ta, tb in zip(a.models.thetas, b.models.thetas, strict=True):
         assert torch.equal(ta, tb)
     np.testing.assert_array_equal(a.models.fit_loss, b.models.fit_loss)
-    for ra, rb in zip(a.train_rngs, b.train_rngs):
+    for ra, rb in zip(a.train_rngs, b.train_rngs, strict=True):
         assert ra.bit_generator.state == rb.bit_generator.state
 
 

@@ -2,19 +2,28 @@
 import math
 
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from morl_interfaces.topics import (ACTIVE_WEIGHTS, ALL_TOPICS, BHF_COMMAND, EPISODE_RESULT, OBSERVATION,
-                                   STATUS, WEIGHTS, MessageError)
 from morl_interfaces.ros_io import from_msg, qos_for, to_msg
+from morl_interfaces.topics import (
+    ACTIVE_WEIGHTS,
+    ALL_TOPICS,
+    BHF_COMMAND,
+    EPISODE_RESULT,
+    OBSERVATION,
+    STATUS,
+    WEIGHTS,
+    MessageError,
+)
 
 
 @given(episode=st.integers(0, 10**9), stage=st.integers(0, 5),
        row=st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=4, max_size=4))
 def test_observation_round_trip_keeps_every_field(episode, stage, row):
-    values = {"episode": episode, "stage": stage, **dict(zip(OBSERVATION.fields[2:], row))}
+    values = {"episode": episode, "stage": stage, **dict(zip(OBSERVATION.fields[2:], row, strict=True))}
     msg = to_msg(OBSERVATION, values)
     assert [d.label for d in msg.layout.dim] == list(OBSERVATION.fields)
     assert all(d.size == 1 and d.stride == 1 for d in msg.layout.dim)

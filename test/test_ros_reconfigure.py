@@ -1,19 +1,19 @@
 """`reconfigure` against a stand-in agent in the test process, over DDS."""
-import sys
-
-from std_msgs.msg import Float64MultiArray
-
-from conftest import python_module_command, wait_for_publishers
-from morl_interfaces.topics import ACTIVE_WEIGHTS, WEIGHTS
-from morl_interfaces.scalarization import check_weights, same_preference
-from morl_interfaces.ros_io import from_msg, qos_for, to_msg
 
 import pytest
+from std_msgs.msg import Float64MultiArray
+
+from morl_interfaces.ros_io import from_msg, qos_for, to_msg
+from morl_interfaces.scalarization import check_weights, same_preference
+from morl_interfaces.topics import ACTIVE_WEIGHTS, WEIGHTS
+
+from conftest import python_module_command, wait_for_publishers
 
 
 def test_weight_checks_name_the_problem():
     assert list(check_weights(3, 7)) == [3.0, 7.0]
-    for args, needle in (((float("nan"), 1), "w_infeed must be finite"), ((-1, 2), "w_infeed must be non-negative"), ((0, 0), "all zero"), ((1, 2e6), "w_thickness must be at most")):
+    for args, needle in (((float("nan"), 1), "w_infeed must be finite"), ((-1, 2), "w_infeed must be non-negative"),
+                         ((0, 0), "all zero"), ((1, 2e6), "w_thickness must be at most")):
         with pytest.raises(ValueError, match=needle):
             check_weights(*args)
     assert same_preference([1, 9], [0.1, 0.9]) and not same_preference([1, 9], [9, 1])

@@ -9,9 +9,16 @@ import pytest
 import yaml
 
 from sim_node.process import ProcessConfig, simulate_schedules
-from sim_node.solution_space import (N_SCHEDULES, all_schedules, enumerate_solution_space,
-                                     friction_prediction_accuracy, harmonic_mean, main, oracle_table,
-                                     pareto_mask)
+from sim_node.solution_space import (
+    N_SCHEDULES,
+    all_schedules,
+    enumerate_solution_space,
+    friction_prediction_accuracy,
+    harmonic_mean,
+    main,
+    oracle_table,
+    pareto_mask,
+)
 
 SMALL = {"friction": {"n_levels": 3}, "numerics": {"substep_mm": 1.0}}
 

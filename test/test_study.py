@@ -10,8 +10,8 @@ import pytest
 import yaml
 
 from morl_control.study import experiment as study
-from morl_interfaces.scalarization import harmonic_mean
 from morl_control.study.experiment import StudyConfig, StudyConfigError, StudyError
+from morl_interfaces.scalarization import harmonic_mean
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = {
@@ -122,8 +122,8 @@ def test_epsilon_restarts_per_task_and_baseline_starts_each_task_from_scratch(ti
 
 
 def test_mcap_output_is_the_live_agent_format(tiny_run):
-    from morl_control.log.analysis import EpisodeTable
     from morl_control.log import read_log
+    from morl_control.log.analysis import EpisodeTable
 
     contents = read_log(study.run_directory_paths(tiny_run, "off_policy", 2)["mcap"])
     assert contents.recovery.complete_episodes == 40
