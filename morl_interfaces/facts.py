@@ -9,7 +9,7 @@ values here are its defaults.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 N_STAGES = 5
 N_OBSERVATION_ROWS = N_STAGES + 1
@@ -36,4 +36,4 @@ def level_index(bhf_kN: float, levels_kN: Sequence[float] = DEFAULT_BHF_LEVELS_K
 
 def same_levels(a: Sequence[float], b: Sequence[float], tol: float = LEVEL_TOLERANCE_KN) -> bool:
     """Whether two sets of BHF levels are the same, in the same order."""
-    return len(a) == len(b) and all(abs(float(x) - float(y)) <= tol for x, y in zip(a, b))
+    return len(a) == len(b) and all(abs(float(x) - float(y)) <= tol for x, y in zip(a, b, strict=True))

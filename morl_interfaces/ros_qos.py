@@ -6,7 +6,8 @@ parameters (rclpy ``QoSOverridingOptions``: reliability, durability, history, de
 """
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from rclpy.event_handler import QoSRequestedIncompatibleQoSInfo, SubscriptionEventCallbacks
 from rclpy.qos import QoSPolicyKind, qos_policy_name_from_kind
@@ -37,7 +38,8 @@ def incompatible_publisher_hint(topic: str, qos: Any, policy_kind: Any) -> str:
             f"-p {QOS_OVERRIDE_PREFIX}{topic}.subscription.{name}:={theirs}")
 
 
-def incompatible_qos_events(topic: Callable[[], str], qos: Callable[[], Any], warn: Callable[[str], None]) -> SubscriptionEventCallbacks:
+def incompatible_qos_events(topic: Callable[[], str], qos: Callable[[], Any],
+                            warn: Callable[[str], None]) -> SubscriptionEventCallbacks:
     """Event callbacks that log :func:`incompatible_publisher_hint` once per new incompatible publisher."""
     seen = {"count": 0}
 

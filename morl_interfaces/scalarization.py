@@ -8,7 +8,8 @@ torch is never imported here: tensors are recognised by their type, so the press
 from __future__ import annotations
 
 import sys
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

@@ -9,8 +9,8 @@ report; a controller must never use them.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 from morl_interfaces.facts import OBSERVATION_VALUE_FIELDS, REWARD_FIELDS, WEIGHT_FIELDS
 
@@ -68,10 +68,11 @@ class TopicSpec:
         if self.optional_fields:
             accepted.append(sorted(self.fields + self.optional_fields))
         if sorted(labels) not in accepted or len(set(labels)) != len(labels):
-            expected = list(self.fields) + ([f"optionally {list(self.optional_fields)}"] if self.optional_fields else [])
+            optional = [f"optionally {list(self.optional_fields)}"] if self.optional_fields else []
+            expected = list(self.fields) + optional
             raise MessageError(f"{self.name}: labels {labels}, expected {expected}")
         out: dict[str, float] = {}
-        for label, value in zip(labels, data):
+        for label, value in zip(labels, data, strict=True):
             value = float(value)
             if not math.isfinite(value):
                 raise MessageError(f"{self.name}: field {label!r} is not finite ({value})")

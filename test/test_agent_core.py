@@ -67,7 +67,8 @@ class Harness:
         learner_values.update(learner or {})
         self.clock, self.logger, self.sent = Clock(), Logger(), []
         self.levels = tuple(levels)
-        self.core = AgentCore(self.settings, learner_values, self.levels, lambda spec, v: self.sent.append((spec, dict(v))),
+        self.core = AgentCore(self.settings, learner_values, self.levels,
+                              lambda spec, v: self.sent.append((spec, dict(v))),
                               self.logger, clock=self.clock)
         config = ProcessConfig.from_dict({**ProcessConfig().to_dict(),
                                           "schedule": {**ProcessConfig().to_dict()["schedule"],
@@ -78,7 +79,7 @@ class Harness:
         return [v for s, v in self.sent if s is spec]
 
     def observation(self, episode: int, stage: int, row) -> dict:
-        return {"episode": episode, "stage": stage, **dict(zip(OBSERVATION_VALUE_FIELDS, map(float, row)))}
+        return {"episode": episode, "stage": stage, **dict(zip(OBSERVATION_VALUE_FIELDS, map(float, row), strict=True))}
 
     def episode(self, episode: int, stages: int = 6, result: bool = True) -> list[dict]:
         """Run ``episode`` against the core: observations, the core's commands applied, the result."""
@@ -172,7 +173,8 @@ def test_joined_late_and_gaps_are_discarded_with_a_reason(tmp_path):
 
 
 def test_interrupted_run_resumes_from_checkpoint_and_log(tmp_path):
-    settings = {"checkpoint_path": str(tmp_path / "{node}" / "ck.pt"), "log_path": str(tmp_path / "{node}" / "run.mcap"),
+    settings = {"checkpoint_path": str(tmp_path / "{node}" / "ck.pt"),
+                "log_path": str(tmp_path / "{node}" / "run.mcap"),
                 "checkpoint_period": 2}
     h = Harness(tmp_path, **settings)
     for episode in range(3):

@@ -4,7 +4,6 @@ and nothing is written where the user stands (no log, no checkpoint by default).
 from __future__ import annotations
 
 import os
-import re
 import signal
 import subprocess
 import sys

@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 from std_msgs.msg import Float64MultiArray
 
-from conftest import python_module_command
 from morl_interfaces.ros_io import from_msg, qos_for
 from morl_interfaces.topics import STATUS
+
+from conftest import python_module_command
 
 
 @pytest.fixture

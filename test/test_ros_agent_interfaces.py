@@ -4,14 +4,14 @@
 same checkpoint (exit 2, one line naming the file and the holder)."""
 from __future__ import annotations
 
-
-from conftest import python_module_command
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from morl_interfaces.ros_io import from_msg, qos_for
 from morl_interfaces.topics import ACTIVE_WEIGHTS, WEIGHTS
+
+from conftest import python_module_command
 
 AGENT = "morl_control.ros.agent_node"
 

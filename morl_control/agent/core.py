@@ -12,21 +12,31 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from morl_control.agent import latency
 from morl_control.agent.episodes import EpisodeInProgress, RecentIds, applied_actions_of
 from morl_control.agent.logbook import DEGRADED, Logbook, describe_failure
+from morl_control.agent.resume import recover_from_log, repair_unfinished_logs_in, resume
 from morl_control.agent.retrainer import Retrainer
-from morl_control.agent.settings import AgentConfigError, AgentSettings, learner_config, learner_differences
+from morl_control.agent.settings import AgentConfigError, AgentSettings, learner_config
 from morl_control.agent.state_files import StateFileLock
 from morl_interfaces.facts import N_STAGES, OBSERVATION_VALUE_FIELDS, REWARD_FIELDS, level_index, same_levels
 from morl_interfaces.scalarization import WeightsError, check_weights
-from morl_interfaces.topics import (ACTIVE_WEIGHTS, BHF_COMMAND, EPISODE_RESULT, OBSERVATION, Q_ESTIMATE,
-                                    RETRAIN_EVENT, STATUS, WEIGHTS, TopicSpec)
+from morl_interfaces.topics import (
+    ACTIVE_WEIGHTS,
+    BHF_COMMAND,
+    EPISODE_RESULT,
+    OBSERVATION,
+    Q_ESTIMATE,
+    RETRAIN_EVENT,
+    STATUS,
+    WEIGHTS,
+    TopicSpec,
+)
 
 MAX_AWAITING_RESULT = 4  # finished episodes kept while their result may still be in flight
 DISCARDED_IN_CHECKPOINT = 1000
@@ -94,7 +104,7 @@ class AgentCore:
                 self.locks.append(StateFileLock(self.checkpoint, settings.node))
             replay_from = None
             if self.checkpoint is not None and settings.resume and self.checkpoint.exists():
-                self.learner, replay_from = self._resume(self.checkpoint, requested)
+                self.learner, replay_from = resume(self, self.checkpoint, requested)
             else:
                 weights = check_weights(settings.w_infeed, settings.w_thickness)
                 self.learner = MorlNfq(requested, weights=weights, seed=settings.seed)
@@ -111,7 +121,7 @@ class AgentCore:
                 self.learner.q_values(stage, np.zeros((1, 1, 4)))
             if settings.log_path is not None:
                 self.locks.append(StateFileLock(settings.log_path, settings.node))
-            self._repair_unfinished_logs([p.parent for p in (settings.log_path, replay_from) if p is not None])
+            repair_unfinished_logs_in(self, [p.parent for p in (settings.log_path, replay_from) if p is not None])
             self.log = Logbook(settings.log_path, self._log_metadata(), settings.log_fsync,
                                settings.log_rotate_episodes, logger, on_part_change=self.save_checkpoint,
                                weights=lambda: (float(self.weights[0]), float(self.weights[1])),
@@ -119,7 +129,7 @@ class AgentCore:
         except BaseException:
             self._release_locks()
             raise
-        retrain_due = self._recover_from_log(replay_from) if replay_from is not None else False
+        retrain_due = recover_from_log(self, replay_from) if replay_from is not None else False
         self.save_checkpoint()  # the lineage (this log) is on disk before the first decision
         mode = ("process" if settings.retrain_mode == "process" else "thread") if settings.background_retrain \
             else "inline"
@@ -128,87 +138,14 @@ class AgentCore:
             self._start_retrain()
 
     # ------------------------------------------------------------------ start-up
-    def _resume(self, path: Path, requested: Any) -> tuple[Any, Path | None]:
-        """The checkpoint's learner, refused when its settings differ from the parameters (unless told)."""
-        from morl_control.learning.checkpoint import load_checkpoint
-        from morl_control.learning.nfq import MorlNfq
-
-        learner, extra = load_checkpoint(path, as_class=MorlNfq)
-        differences = learner_differences(requested.to_dict(), learner.config.to_dict())
-        if differences and not self.settings.take_checkpoint_learner:
-            raise AgentConfigError(f"checkpoint {path} was written by another learner ({'; '.join(differences)}); "
-                                   f"start with matching parameters, -p take_checkpoint_learner:=true to run the "
-                                   f"checkpoint's learner, or another checkpoint_path")
-        if differences:
-            self.logger.warning(f"running the checkpoint's learner, not the parameters: {'; '.join(differences)}")
-        levels = extra.get("bhf_levels_kN")
-        if levels is not None and not same_levels(levels, self.levels_kN):
-            raise AgentConfigError(f"checkpoint {path} learned BHF levels {levels} kN, the process has "
-                                   f"{list(self.levels_kN)} kN; use another checkpoint_path")
-        self.last_learned_episode = int(extra.get("last_learned_episode", learner.episode_count - 1))
-        self.highest_episode_seen = int(extra.get("highest_episode_seen", self.last_learned_episode))
-        for episode in extra.get("discarded", []):
-            self.discarded.add(int(episode))
-        for episode in extra.get("unlogged", []):
-            self.unlogged_learned.add(int(episode))
-        self.unlogged_count = int(extra.get("unlogged_count", 0))
-        self.logger.info(f"resumed from {path}: {learner.episode_count} episodes, {learner.dataset_size} "
-                         f"episodes in the sample set")
-        return learner, (Path(extra["log_path"]) if extra.get("log_path") else None)
-
-    def _repair_unfinished_logs(self, folders: list[Path]) -> None:
-        """Logs left unfinished by a crash (kill -9, power loss, a full disk) get a finished copy, so that
-        standard readers open them; the original stays beside it as ``.unfinished``."""
-        from morl_control.log import repair_unfinished_logs
-
-        for folder in dict.fromkeys(folders):
-            if folder.is_dir():
-                repaired = repair_unfinished_logs(folder, on_error=lambda path, exc: self.logger.error(
-                    f"cannot repair the unfinished log {path}: {exc}"))
-                for path in repaired:
-                    self.logger.warning(f"finished the log {path} that a previous run left unfinished "
-                                        f"(original kept as {path.name}.unfinished)")
-
     def _log_metadata(self) -> dict[str, dict[str, Any]]:
         return {"agent": self.settings.metadata(), "learner": self.learner.config.to_dict(),
                 "process": {"bhf_levels_kN": list(self.levels_kN), "namespace": self.namespace}}
 
-    def _recover_from_log(self, log_path: Path) -> bool:
-        """Learn the episodes that the previous run completed after its last checkpoint (they are in its
-        log), and mark the ones it left unfinished as discarded. True when a retrain is due."""
-        from morl_control.log import LogError, read_log
-
-        try:
-            contents = read_log(log_path)
-        except LogError as exc:
-            self.logger.error(f"cannot recover episodes after the checkpoint: {exc}")
-            return False
-        retrain_due = False
-        recovered = 0
-        for record in sorted(contents.episodes, key=lambda r: r.episode):
-            if record.episode <= self.last_learned_episode or record.episode in self.discarded:
-                continue
-            weights = np.asarray(record.weights, dtype=float)
-            if np.all(np.isfinite(weights)) and not np.array_equal(weights, self.learner.weights[0]):
-                self.learner.set_weights(weights)
-            applied = applied_actions_of(record.observations, record.actions, self.levels_kN)
-            retrain_due |= bool(self.learner.record_episode(record.observations, applied, record.reward))
-            self.last_learned_episode = record.episode
-            recovered += 1
-        self.highest_episode_seen = max(self.highest_episode_seen, self.last_learned_episode)
-        self.weights = np.asarray(self.learner.weights[0], dtype=float)
-        interrupted = [e for e in contents.recovery.incomplete_episodes if e > self.last_learned_episode]
-        for episode in interrupted:
-            self.highest_episode_seen = max(self.highest_episode_seen, episode)
-            self._mark_discarded(episode, f"interrupted: the previous agent run stopped inside it "
-                                          f"(incomplete in {log_path})")
-        self.logger.info(f"recovered {recovered} episodes from {log_path} after the checkpoint; "
-                         f"discarded interrupted episodes {interrupted}; {contents.recovery.summary()}")
-        return retrain_due
-
     def startup_summary(self) -> str:
         config = self.learner.config
-        return (f"agent ready: learner {config.variant}/{config.update}, hidden {[list(h) for h in config.hidden_layers]}, "
+        hidden = [list(h) for h in config.hidden_layers]
+        return (f"agent ready: learner {config.variant}/{config.update}, hidden {hidden}, "
                 f"retrain every {config.retrain_every}, weights {self.weights.tolist()}, "
                 f"levels {list(self.levels_kN)} kN, log {self.log.path or 'none'}, "
                 f"checkpoint {self.checkpoint or 'none'}")
@@ -329,7 +266,7 @@ class AgentCore:
 
     def row_problem(self, stage: int, row: np.ndarray) -> str | None:
         """Why an observation row is implausible, or None."""
-        for name, value, low, high in zip(OBSERVATION_VALUE_FIELDS, row, self.row_low, self.row_high):
+        for name, value, low, high in zip(OBSERVATION_VALUE_FIELDS, row, self.row_low, self.row_high, strict=True):
             if not low <= value <= high:
                 return f"{name} = {value:g} is outside the plausible range [{low:g}, {high:g}]"
         if stage > 0 and level_index(float(row[3]), self.levels_kN) is None:

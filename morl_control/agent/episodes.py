@@ -1,8 +1,8 @@
 """What the agent holds of one episode while it runs, and the bounded set of episode ids it discarded."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 

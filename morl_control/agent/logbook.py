@@ -11,11 +11,19 @@ from __future__ import annotations
 
 import errno
 import os
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
-from morl_control.log import (PART_METADATA, ROTATION_METADATA, EpisodeLogWriter, LogError, is_finished, part_path,
-                              repair_log)
+from morl_control.log import (
+    PART_METADATA,
+    ROTATION_METADATA,
+    EpisodeLogWriter,
+    LogError,
+    is_finished,
+    part_path,
+    repair_log,
+)
 from morl_interfaces.topics import TopicSpec
 
 OK, DEGRADED, OFF = "ok", "degraded", "off"
@@ -26,7 +34,8 @@ def describe_failure(exc: BaseException) -> str:
     code = getattr(exc, "errno", None) or getattr(getattr(exc, "__cause__", None), "errno", None)
     text = str(exc)
     if code == errno.ENOSPC:
-        return f"{text} (ENOSPC)" if "no space left on device" in text.lower() else f"no space left on device (ENOSPC): {text}"
+        named = "no space left on device" in text.lower()
+        return f"{text} (ENOSPC)" if named else f"no space left on device (ENOSPC): {text}"
     return text
 
 

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from morl_control.learning.retrain_worker import RetrainWorker, RetrainWorkerError
 

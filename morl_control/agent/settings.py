@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from morl_interfaces.scalarization import WeightsError, check_weights
 
@@ -173,7 +174,7 @@ class AgentSettings:
     node: str = "/agent"
 
     @classmethod
-    def from_values(cls, values: Mapping[str, Any], node: str = "/agent") -> "AgentSettings":
+    def from_values(cls, values: Mapping[str, Any], node: str = "/agent") -> AgentSettings:
         """Checked settings from the parameter values; AgentConfigError names the first bad one."""
         v = dict(values)
         for name in ("background_retrain", "resume", "take_checkpoint_learner", "log_fsync"):

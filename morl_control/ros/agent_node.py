@@ -14,7 +14,8 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -24,15 +25,30 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, String
 
-from morl_control.agent.settings import (AGENT_PARAMETERS, WEIGHT_PARAMETERS, AgentConfigError, AgentSettings,
-                                         bhf_levels_of, learner_parameters)
+from morl_control.agent.settings import (
+    AGENT_PARAMETERS,
+    WEIGHT_PARAMETERS,
+    AgentConfigError,
+    AgentSettings,
+    bhf_levels_of,
+    learner_parameters,
+)
 from morl_control.agent.state_files import StateFileBusy
 from morl_interfaces.description import parse_press_description
 from morl_interfaces.ros_io import LATCHED_QOS as LATCHED_PROFILE
 from morl_interfaces.ros_io import from_msg, init_node_process, qos_for, to_msg
 from morl_interfaces.ros_qos import QOS_OVERRIDE_PREFIX, incompatible_qos_events, overridable
-from morl_interfaces.topics import (ACTIVE_WEIGHTS, BHF_COMMAND, EPISODE_RESULT, OBSERVATION, PRESS_DESCRIPTION,
-                                    STATUS, WEIGHTS, MessageError, TopicSpec)
+from morl_interfaces.topics import (
+    ACTIVE_WEIGHTS,
+    BHF_COMMAND,
+    EPISODE_RESULT,
+    OBSERVATION,
+    PRESS_DESCRIPTION,
+    STATUS,
+    WEIGHTS,
+    MessageError,
+    TopicSpec,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -125,7 +141,8 @@ class AgentNode(Node):
         weights = self.core.pending_weights
         self._syncing = True
         try:
-            self.set_parameters([Parameter(name, value=float(w)) for name, w in zip(WEIGHT_PARAMETERS, weights)])
+            self.set_parameters([Parameter(name, value=float(w))
+                                 for name, w in zip(WEIGHT_PARAMETERS, weights, strict=True)])
         finally:
             self._syncing = False
 
