@@ -34,8 +34,8 @@ def main(argv=None) -> int:
     from std_msgs.msg import Float64MultiArray
 
     from morl_control.log import read_log
-    from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
     from morl_interfaces.ros_io import from_msg, qos_for, to_msg
+    from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
 
     work = Path(tempfile.mkdtemp(prefix="burst-"))
     agent = start("agent", "morl_control.ros.agent_node", "agent.yaml", {

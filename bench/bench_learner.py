@@ -64,11 +64,13 @@ def bench_retrain_time(sizes=(250, 1000, 4000), repeats: int = 3) -> dict:
                 iterations[name] = models.fit_iterations[:, 0].tolist()
         row = {"median_s": float(np.median(times["new"])), "min_s": float(np.min(times["new"])),
                "lbfgs_iterations_per_stage": iterations["new"],
-               "old_fit_median_s": float(np.median(times["old"])), "old_fit_lbfgs_iterations_per_stage": iterations["old"],
+               "old_fit_median_s": float(np.median(times["old"])),
+               "old_fit_lbfgs_iterations_per_stage": iterations["old"],
                "speedup": float(np.median(times["old"]) / np.median(times["new"]))}
         out[str(n)] = row
         print(f"retrain |D| = {n:5d} episodes: median {row['median_s']:.3f} s (min {row['min_s']:.3f} s), old fit "
-              f"{row['old_fit_median_s']:.3f} s ({row['speedup']:.1f}x); L-BFGS iterations per stage {iterations['new']} "
+              f"{row['old_fit_median_s']:.3f} s ({row['speedup']:.1f}x); "
+              f"L-BFGS iterations per stage {iterations['new']} "
               f"(old {iterations['old']})")
     return out
 

@@ -36,7 +36,8 @@ def run(directory: Path, episodes: int, rotate_every: int) -> dict:
             writer.write_weights_change(record.weights, record.episode, stamp_ns=record.episode * 10**6)
         writer.write_episode(record, stamp_ns=(record.episode + 1) * 10**6)
         if (record.episode + 1) % 500 == 0:
-            traced.append({"episodes": record.episode + 1, "traced_kB": round(tracemalloc.get_traced_memory()[0] / 1024, 1)})
+            traced_kB = round(tracemalloc.get_traced_memory()[0] / 1024, 1)
+            traced.append({"episodes": record.episode + 1, "traced_kB": traced_kB})
     writer.close()
     tracemalloc.stop()
     assert read_run(first).recovery.complete_episodes == episodes

@@ -31,7 +31,8 @@ def run_once(retrain_mode: str) -> dict | None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
         agent = subprocess.Popen(
-            [sys.executable, "-m", "morl_control.ros.agent_node", "--ros-args", "--params-file", str(REPO / "config/agent.yaml"),
+            [sys.executable, "-m", "morl_control.ros.agent_node", "--ros-args",
+             "--params-file", str(REPO / "config/agent.yaml"),
              "-p", f"log_path:={tmp_path / 'bench.mcap'}", "-p", "checkpoint_path:=''",
              "-p", f"stats_path:={tmp_path / 'stats.json'}", "-p", f"retrain_mode:={retrain_mode}"],
             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)

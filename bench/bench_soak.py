@@ -69,8 +69,8 @@ def main(argv=None) -> int:
     from std_msgs.msg import Float64MultiArray
 
     from morl_control.log import find_parts, read_run
-    from morl_interfaces.topics import ACTIVE_WEIGHTS, STATUS, WEIGHTS
     from morl_interfaces.ros_io import from_msg, qos_for, to_msg
+    from morl_interfaces.topics import ACTIVE_WEIGHTS, STATUS, WEIGHTS
 
     work = Path(tempfile.mkdtemp(prefix="soak-"))
     agent = start("agent", "morl_control.ros.agent_node", "agent.yaml", {
@@ -124,7 +124,8 @@ def main(argv=None) -> int:
     half = len(p99) // 2
     summary = {
         "episodes": status["episode_count"], "elapsed_s": round(elapsed, 1),
-        "episodes_per_s": round(status["episode_count"] / elapsed, 1), "exit_codes": {"press": codes[0], "agent": codes[1]},
+        "episodes_per_s": round(status["episode_count"] / elapsed, 1),
+        "exit_codes": {"press": codes[0], "agent": codes[1]},
         "log": {"complete_episodes": log.recovery.complete_episodes, "finished": log.recovery.finished,
                 "damaged": log.recovery.damaged, "discarded": len(log.discarded),
                 "weights_changes": [(c.effective_episode, c.weights) for c in log.weights_changes],
@@ -160,7 +161,8 @@ def main(argv=None) -> int:
         base["rotated"] = summary
         if "memory" in base:
             base["memory_comparison"] = {
-                "one_file": {k: base["memory"].get(k, rss_slope_bytes_per_episode(base["samples"], base["memory"]["from_episode"])
+                "one_file": {k: base["memory"].get(k, rss_slope_bytes_per_episode(base["samples"],
+                                                                                   base["memory"]["from_episode"])
                             if k == "rss_slope_bytes_per_episode" else None)
                     for k in ("growth_bytes_per_episode", "rss_slope_bytes_per_episode", "rss_growth_kB",
                                                              "from_episode", "to_episode")},

@@ -28,7 +28,7 @@ import torch
 import morl_control.learning.nfq as nfq_module
 from morl_control.learning.nfq import BatchedMorlNfq, LearnerConfig
 from morl_control.learning.qfunction import FitResult, LbfgsSettings, NetworkSpec, fit_lbfgs_batched, init_parameters
-from morl_control.study.experiment import StudyConfig, task_sequences
+from morl_control.study.experiment import StudyConfig
 from sim_node.process import DeepDrawingProcess
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -251,8 +251,8 @@ def slice_check(full: StudyConfig, fit_costs: dict[str, tuple[float, float]], ac
             measured = time.perf_counter() - start
         torch.set_num_threads(1)
         out[name] = {"K": k, "measured_s": measured, "model_s": model["cpu_s"], "ratio": measured / model["cpu_s"]}
-        print(f"one-task slice of the paper study, {name}, K={k}: measured {measured:.1f} s, model {model['cpu_s']:.1f} s "
-              f"(x{measured / model['cpu_s']:.2f})")
+        print(f"one-task slice of the paper study, {name}, K={k}: measured {measured:.1f} s, "
+              f"model {model['cpu_s']:.1f} s (x{measured / model['cpu_s']:.2f})")
     return out
 
 
@@ -274,7 +274,8 @@ def main() -> int:
     results["training_gflops_K32_N1000"] = training["new"]["gflops"]
     results["training_fraction_of_matmul_1_thread"] = training["new"]["gflops"] / results["matmul_gflops_1_thread"]
     for name in FITS:
-        print(f"{name} batched L-BFGS (K=32, N=1000, stage-4 net, 1 thread, 30 it.): {training[name]['seconds']:.3f} s, "
+        print(f"{name} batched L-BFGS (K=32, N=1000, stage-4 net, 1 thread, 30 it.): "
+              f"{training[name]['seconds']:.3f} s, "
               f"{training[name]['gflops']:.1f} GFLOP/s executed = "
               f"{100 * training[name]['gflops'] / results['matmul_gflops_1_thread']:.0f} % of 1-thread matmul "
               f"({training[name]['old_equivalent_gflops']:.1f} GFLOP/s counted as the old fit's work)")
@@ -290,7 +291,8 @@ def main() -> int:
                 + f"; new batched vs old one by one {row['new_batched_vs_old_one_by_one']:5.1f}x")
 
     results["threads_vs_processes"] = tvp = threads_vs_processes()
-    print("fits per second (K=32, N=1000, 20 it.): " + ", ".join(f"{mode}: {v:.2f}" for mode, v in tvp["fits_per_s"].items()))
+    print("fits per second (K=32, N=1000, 20 it.): "
+          + ", ".join(f"{mode}: {v:.2f}" for mode, v in tvp["fits_per_s"].items()))
 
     paper = LearnerConfig()
     conditioned = LearnerConfig(variant="weight_conditioned")
@@ -308,7 +310,8 @@ def main() -> int:
     act = {kk: act_seconds_per_episode(kk) for kk in (1, 8, 100)}
     results["cost_model"] = {**per_learner, "act_s_per_lockstep_episode": act}
     plain = per_learner["plain"]
-    print(f"retrain (paper L-BFGS, 5 stages, K=16) per learner: {plain['retrain_s_per_learner_N250']:.3f} s at |D|=250, "
+    print(f"retrain (paper L-BFGS, 5 stages, K=16) per learner: "
+          f"{plain['retrain_s_per_learner_N250']:.3f} s at |D|=250, "
           f"{plain['retrain_s_per_learner_N1000']:.3f} s at |D|=1000 (old fit {t1000_old:.3f} s, "
           f"{t1000_old / plain['retrain_s_per_learner_N1000']:.1f}x); weight-conditioned (K=2): "
           f"{per_learner['scalar_grid']['retrain_s_per_learner_N250']:.3f} / "
@@ -324,15 +327,17 @@ def main() -> int:
         run_dir = ROOT / "out" / "bench_quick"
         subprocess.run(["rm", "-rf", str(run_dir)], check=True)
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "morl_control.study.experiment", str(ROOT / "config" / "study_quick.yaml"),
-                        "--run-dir", str(run_dir), "--no-progress"], check=True)
+        subprocess.run([sys.executable, "-m", "morl_control.study.experiment",
+                        str(ROOT / "config" / "study_quick.yaml"), "--run-dir", str(run_dir), "--no-progress"],
+                       check=True)
         measured = time.perf_counter() - start
     else:
         timing = ROOT / "results" / "quick" / "timing.json"
         if timing.exists():
             measured = json.loads(timing.read_text())["wall_s"]
     results["full_study_by_batch_size"] = {
-        str(b): study_cost(full.replace(batch_size=b), fit_costs, act, min(full.workers, cores))["wall_s_scheduled"] / 3600
+        str(b): study_cost(full.replace(batch_size=b), fit_costs, act,
+                           min(full.workers, cores))["wall_s_scheduled"] / 3600
         for b in (100, 50, 20)}
     print("full paper study, units scheduled on the workers, by batch_size: "
           + ", ".join(f"{b}: {h:.1f} h" for b, h in results["full_study_by_batch_size"].items()))

@@ -82,8 +82,8 @@ def fit_lbfgs_batched_autograd(spec: NetworkSpec, theta0: torch.Tensor, x: torch
             store = moved & (ys > 1e-10)
             s_hist = torch.where(store[:, None, None], torch.cat([s_hist[:, 1:], s_new[:, None]], 1), s_hist)
             y_hist = torch.where(store[:, None, None], torch.cat([y_hist[:, 1:], y_new[:, None]], 1), y_hist)
-            rho_hist = torch.where(store[:, None], torch.cat([rho_hist[:, 1:], (1.0 / ys.clamp_min(1e-10))[:, None]], 1),
-                                   rho_hist)
+            rho_new = (1.0 / ys.clamp_min(1e-10))[:, None]
+            rho_hist = torch.where(store[:, None], torch.cat([rho_hist[:, 1:], rho_new], 1), rho_hist)
             loss_change = (loss - new_loss).abs()
             step_size = (s_new.abs().amax(1))
             theta, loss, grad = new_theta, new_loss, new_grad
