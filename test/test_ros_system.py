@@ -85,7 +85,7 @@ def test_120_episodes_with_a_weight_change_are_logged_once_each(ros_node, spawn,
     with Reader(tmp_path / "run.mcap") as reader:
         for connection, _, raw in reader.messages():
             message = typestore.deserialize_cdr(raw, connection.msgtype)
-            commands += connection.topic == "press/bhf_command"
+            commands += connection.topic == "/press/bhf_command"  # absolute, as rosbag2 records it
             assert len(message.layout.dim) == len(message.data)
     assert commands == 120 * 5
 
