@@ -273,3 +273,24 @@ def test_bad_settings_name_the_parameter(change, message):
     values.update(change)
     with pytest.raises(PressConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
         PressSettings.from_parameters(values, LEVELS)
+
+
+def test_the_press_description_round_trips_and_bad_ones_are_named():
+    import json
+
+    from morl_interfaces.description import parse_press_description, press_description
+    from morl_interfaces.topics import MessageError
+
+    text = press_description(LEVELS, "/cell1/press")
+    assert json.loads(text) == {"bhf_levels_kN": LEVELS, "n_stages": N_STAGES, "node": "/cell1/press"}
+    assert parse_press_description(text)["bhf_levels_kN"] == LEVELS
+    good = json.loads(text)
+    for change, message in [({"bhf_levels_kN": [40.0, 20.0]}, "increasing order"),
+                            ({"bhf_levels_kN": [20.0, float("nan")]}, "positive finite"),
+                            ({"bhf_levels_kN": []}, "positive finite"), ({"n_stages": 0}, "positive integer"),
+                            ({"n_stages": True}, "positive integer"), ({"node": "press"}, "fully qualified"),
+                            ({"extra": 1}, "expected the keys")]:
+        with pytest.raises(MessageError, match=message):
+            parse_press_description(json.dumps({**good, **change}))
+    with pytest.raises(MessageError, match="not JSON"):
+        parse_press_description("{levels: 1")
