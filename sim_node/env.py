@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from sim_node.process import (N_ACTIONS, N_STAGES, OBSERVATION_FIELDS, REWARD_FIELDS, DeepDrawingProcess,
-                              ProcessConfig)
+from sim_node.process import N_ACTIONS, N_STAGES, OBSERVATION_FIELDS, REWARD_FIELDS, DeepDrawingProcess, ProcessConfig
 
 ENV_ID = "morl-deep-drawing-v0"
 
@@ -26,12 +25,12 @@ try:  # optional dependency: real gymnasium spaces and base class
 
     _EnvBase: type = _gym.Env
 except ImportError:  # pragma: no cover - exercised when gymnasium is absent
-    _gym = None
-    _spaces = None
+    _gym = None  # type: ignore[assignment]
+    _spaces = None  # type: ignore[assignment]
     _EnvBase = object
 
 
-class DeepDrawingEnv(_EnvBase):  # type: ignore[misc, valid-type]
+class DeepDrawingEnv(_EnvBase):
     """One press episode at a time; the noisy observables plus the stage index as observation."""
 
     metadata: dict[str, Any] = {"render_modes": []}

@@ -24,9 +24,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -241,7 +242,7 @@ class ProcessConfig:
         return span * np.array([n.punch_force_fraction, n.blank_infeed_fraction, n.bh_offset_fraction, 0.0])
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any] | None) -> "ProcessConfig":
+    def from_dict(cls, data: Mapping[str, Any] | None) -> ProcessConfig:
         """Defaults overridden by ``data`` (nested sections); unknown keys raise ConfigError."""
         data = {} if data is None else data
         if not isinstance(data, Mapping):
@@ -254,7 +255,7 @@ class ProcessConfig:
         return cls(**kwargs)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "ProcessConfig":
+    def from_yaml(cls, path: str | Path) -> ProcessConfig:
         """Read a YAML file holding the sections at top level (or under a ``process:`` key)."""
         import yaml
 
@@ -347,7 +348,7 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(all(v > 0 for v in s.bhf_levels_kN), "schedule.bhf_levels_kN", "must be > 0")
     _require(s.prestage_bhf_kN >= 0, "schedule.prestage_bhf_kN", "must be >= 0")
     _require(len(s.stroke_mm) == N_STAGES, "schedule.stroke_mm", f"needs {N_STAGES} cumulative stage ends")
-    _require(all(b > a for a, b in zip((0.0,) + s.stroke_mm, s.stroke_mm)), "schedule.stroke_mm",
+    _require(all(b > a for a, b in zip((0.0,) + s.stroke_mm, s.stroke_mm, strict=False)), "schedule.stroke_mm",
              "must be strictly increasing and > 0")
     _require(fr.alpha > 0 and fr.beta > 0, "friction.alpha/beta", "must be > 0")
     _require(fr.scale > 0 and fr.step > 0, "friction.scale/step", "must be > 0")
@@ -459,8 +460,9 @@ class _Model:
         self.n_rings, self.n_punch_rings = n_p + n_w, n_p
         # --- stroke sub-steps per stage and the geometry along them
         ends = np.concatenate([[0.0], cfg.stroke_mm])
-        self.substeps = [max(1, int(math.ceil((b - a) / nu.substep_mm - 1e-9))) for a, b in zip(ends[:-1], ends[1:])]
-        self.stage_h = [np.linspace(a, b, k + 1) for a, b, k in zip(ends[:-1], ends[1:], self.substeps)]
+        self.substeps = [max(1, int(math.ceil((b - a) / nu.substep_mm - 1e-9)))
+                         for a, b in zip(ends[:-1], ends[1:], strict=True)]
+        self.stage_h = [np.linspace(a, b, k + 1) for a, b, k in zip(ends[:-1], ends[1:], self.substeps, strict=True)]
         self.wall_slot_width = cfg.stroke_mm[-1] / (n_w - 1)
         # share of Siebel's bending term in force on each sub-step (mid-step span angle)
         onset = math.radians(c.die_bending_onset_deg)
@@ -588,7 +590,7 @@ class _Model:
         lengths = [self.r_flat, self.a_p * b, span, self.a_d * b]
         r_all, a_all = [], []
         total = 0.0
-        for r, L in zip(seg_r, lengths):
+        for r, L in zip(seg_r, lengths, strict=True):
             s = np.linspace(0.0, L, n)
             da = 2 * math.pi * 0.5 * (r[1:] + r[:-1]) * np.diff(s)
             a = total + np.concatenate([[0.0], np.cumsum(da)])
@@ -621,7 +623,7 @@ class _State:
     rim_kept_lift_mm: np.ndarray  # (n,) rim thickening kept from the BHF it formed under (observation only)
     last_observation: np.ndarray  # (n, 4) noise-free observation; frozen once an episode has failed
 
-    def take(self, idx: np.ndarray) -> "_State":
+    def take(self, idx: np.ndarray | slice) -> _State:
         return _State(**{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)})
 
 
@@ -659,7 +661,8 @@ def _update_demand(model: _Model, st: _State, column: int | None = None) -> None
     transfer = st.friction[:, None] + model.cfg.calibration.punch_arc_load_transfer_per_rad
     vol = st.ring_volume[:, cols]
     factor = np.exp(-transfer * model.wrap_to_wall[None, cols]) * st.ring_weight[:, cols]
-    st.ring_demand[:, cols] = np.where(live & (vol > 0), factor / (model.capacity_base[None, cols] * np.where(vol > 0, vol, 1.0)), 0.0)
+    capacity = model.capacity_base[None, cols] * np.where(vol > 0, vol, 1.0)
+    st.ring_demand[:, cols] = np.where(live & (vol > 0), factor / capacity, 0.0)
 
 
 def _thickening(model: _Model, origin: np.ndarray, radius: np.ndarray, bhf_kN: np.ndarray) -> np.ndarray:
@@ -765,7 +768,8 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         d_volume = drawn_area * s_e
         rho_new = np.sqrt(rho_e ** 2 + d_volume / (math.pi * s0))
         rho_new = np.minimum(rho_new, R0 - 1e-6)
-        slot = model.n_punch_rings + min(1 + int(0.5 * (h0 + h1) // model.wall_slot_width), cfg.numerics.wall_elements - 1)
+        slot = model.n_punch_rings + min(1 + int(0.5 * (h0 + h1) // model.wall_slot_width),
+                                         cfg.numerics.wall_elements - 1)
         # failed episodes have zero ring demand (set below), so their rings no longer change
         st.ring_E = E_new
         st.ring_g = np.minimum(np.maximum(st.ring_g, g_d), model.G_max)
@@ -863,7 +867,8 @@ def _thinnest(st: _State) -> np.ndarray:
     return np.where(st.ring_volume > 0, t, np.inf).min(axis=1)
 
 
-def terminal_rewards(draw_in_mm: Any, min_thickness_mm: Any, failed: Any, reward: RewardConfig | None = None) -> np.ndarray:
+def terminal_rewards(draw_in_mm: Any, min_thickness_mm: Any, failed: Any,
+                     reward: RewardConfig | None = None) -> np.ndarray:
     """The terminal reward vectors (n, 2) = (material efficiency, thickness), each term in [0, scale].
 
     The one reward definition of the project: the fast model and the FE backend both score with it.

@@ -1,1 +1,2 @@
-"""The learner: vector Q per stage fitted backwards with L-BFGS, exploration, checkpoints, evaluation against the oracle."""
+"""The learner: vector Q per stage fitted backwards with L-BFGS, exploration, checkpoints, evaluation against
+the oracle."""

@@ -153,8 +153,16 @@ def load_learner(path: str | Path, as_class: type | None = None):
 
 def load_checkpoint(path: str | Path, as_class: type | None = None) -> tuple[Any, dict[str, Any]]:
     """``(learner, extra)`` of the checkpoint at ``path`` (see :func:`load_learner`, :func:`save_learner`)."""
-    from morl_control.learning.nfq import N_OBJECTIVES, N_OBSERVATIONS, N_STAGES, BatchedMorlNfq, LearnerConfig, MorlNfq, StageModels, \
-        StateNormalizer
+    from morl_control.learning.nfq import (
+        N_OBJECTIVES,
+        N_OBSERVATIONS,
+        N_STAGES,
+        BatchedMorlNfq,
+        LearnerConfig,
+        MorlNfq,
+        StageModels,
+        StateNormalizer,
+    )
 
     path = Path(path)
     if not path.is_file():
@@ -171,7 +179,7 @@ def load_checkpoint(path: str | Path, as_class: type | None = None) -> tuple[Any
         meta = json.loads(payload["metadata_json"])
         config = LearnerConfig.from_dict(meta["config"])
         k = int(meta["n_learners"])
-        cls = as_class or (MorlNfq if meta["class"] == "MorlNfq" else BatchedMorlNfq)
+        cls: type[Any] = as_class or (MorlNfq if meta["class"] == "MorlNfq" else BatchedMorlNfq)
         normalizer = StateNormalizer(tuple(meta["normalizer"]["low"]), tuple(meta["normalizer"]["high"]))
         if issubclass(cls, MorlNfq):
             _require(k == 1, path, "a MorlNfq checkpoint must hold one learner")
@@ -183,7 +191,7 @@ def load_checkpoint(path: str | Path, as_class: type | None = None) -> tuple[Any
         act = payload["actions"].numpy()
         rew = payload["rewards"].numpy()
         n = int(counts.max()) if counts.size else 0
-        _require(counts.shape == (k,) and np.all(counts >= 0), path, "bad sample counts")
+        _require(counts.shape == (k,) and bool(np.all(counts >= 0)), path, "bad sample counts")
         _require(obs.shape == (k, n, N_STAGES + 1, N_OBSERVATIONS) and act.shape == (k, n, N_STAGES)
                  and rew.shape == (k, n, N_OBJECTIVES), path, "sample arrays have inconsistent shapes")
         _require(bool(np.all(np.isfinite(obs))) and bool(np.all(np.isfinite(rew)))
@@ -200,9 +208,9 @@ def load_checkpoint(path: str | Path, as_class: type | None = None) -> tuple[Any
         learner._episodes = np.asarray(meta["episodes"], dtype=np.int64)
         learner._task_episodes = np.asarray(meta["task_episodes"], dtype=np.int64)
         learner._task_index = np.asarray(meta["task_index"], dtype=np.int64)
-        for rng, state in zip(learner.act_rngs, meta["act_rngs"]):
+        for rng, state in zip(learner.act_rngs, meta["act_rngs"], strict=True):
             rng.bit_generator.state = state
-        for rng, state in zip(learner.train_rngs, meta["train_rngs"]):
+        for rng, state in zip(learner.train_rngs, meta["train_rngs"], strict=True):
             rng.bit_generator.state = state
         learner.models = StageModels(tuple(thetas), np.asarray(meta["models_trained"], dtype=bool),
                                      np.asarray(meta["models_episodes_used"], dtype=np.int64),

@@ -8,8 +8,8 @@ its own data, so a learner fitted in a batch matches the same learner fitted alo
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -48,7 +48,7 @@ class NetworkSpec:
     def layer_sizes(self) -> list[tuple[int, int]]:
         """(fan_in, fan_out) of every affine layer."""
         sizes = [self.n_inputs, *self.hidden, self.n_outputs]
-        return list(zip(sizes[:-1], sizes[1:]))
+        return list(zip(sizes[:-1], sizes[1:], strict=True))
 
     @property
     def n_params(self) -> int:
@@ -232,7 +232,8 @@ class MaskedMseEvaluator:
             theta, count = theta.index_select(0, select), count.index_select(0, select)
             err = self._take(err, select, self._picked_err)
             # the picked inputs' buffers may hold x itself (a subset loss call): pick x from its source
-            inputs = [self._take(t, select, buffer) for t, buffer in zip(inputs[1:], self._picked_inputs[1:])]
+            inputs = [self._take(t, select, buffer)
+                      for t, buffer in zip(inputs[1:], self._picked_inputs[1:], strict=True)]
             inputs.insert(0, x.index_select(0, select))
         k = theta.shape[0]
         grad = theta.new_empty(theta.shape)
@@ -284,9 +285,9 @@ def _two_loop(grad: torch.Tensor, s: list[torch.Tensor], y: list[torch.Tensor], 
     """Two-loop recursion over history pairs given newest first, each ``(K, P)`` / rho ``(K,)``."""
     m = len(s)
     q = grad.clone()
-    alphas = [None] * m
+    alphas: list[torch.Tensor] = []
     for j in range(m):
-        alphas[j] = rho[j] * dot(s[j], q)
+        alphas.append(rho[j] * dot(s[j], q))
         q.addcmul_(y[j], alphas[j][:, None], value=-1.0)
     ys_new = dot(s[0], y[0])
     yy_new = dot(y[0], y[0])
@@ -308,7 +309,8 @@ def fit_lbfgs_batched(spec: NetworkSpec, theta0: torch.Tensor, x: torch.Tensor, 
     negligible, or its line search fails; the others go on. Full batch, float32. Line-search trials
     evaluate only the learners still searching, and the gradient only where the trial is accepted.
     Learners are fitted in groups of at most ``max_group_samples`` samples (K_group * N) and
-    ``MAX_GROUP_HISTORY_FLOATS`` history floats (default ``MAX_GROUP_SAMPLES``); the grouping does not change any learner's numbers.
+    ``MAX_GROUP_HISTORY_FLOATS`` history floats (default ``MAX_GROUP_SAMPLES``); the grouping does not change
+    any learner's numbers.
     """
     n_learners, n_samples = x.shape[:2]
     max_group_samples = MAX_GROUP_SAMPLES if max_group_samples is None else max_group_samples
@@ -362,7 +364,8 @@ def _fit_group(spec: NetworkSpec, theta0: torch.Tensor, x: torch.Tensor, y: torc
                 else:
                     trial = theta[rows] + step[rows, None] * direction[rows]
                 trial_loss = evaluator.loss(trial, None if everyone else rows)
-                ok = torch.isfinite(trial_loss) & (trial_loss <= loss[rows] + settings.armijo_c1 * step[rows] * slope[rows])
+                armijo = loss[rows] + settings.armijo_c1 * step[rows] * slope[rows]
+                ok = torch.isfinite(trial_loss) & (trial_loss <= armijo)
                 if bool(ok.any()):
                     accepted = ok.nonzero().squeeze(1)
                     all_ok = len(accepted) == len(rows)

@@ -60,7 +60,7 @@ class RetrainWorker:
         if start_method not in ("spawn", "forkserver"):
             raise ValueError(f"start_method must be 'spawn' or 'forkserver' (the agent has DDS threads; "
                              f"fork is unsafe), got {start_method!r}")
-        self._context = multiprocessing.get_context(start_method)
+        self._context: Any = multiprocessing.get_context(start_method)  # typeshed's BaseContext lacks Process
         self._process: Any = None
         self._conn: Connection | None = None
         self._busy = False
