@@ -217,10 +217,17 @@ def endpoint_gid(gid: Sequence[int]) -> bytes:
     return bytes(gid[:RMW_GID_STORAGE_SIZE])
 
 
+UNKNOWN_NODE_NAME = "_NODE_NAME_UNKNOWN_"
+"""What the graph lists for an endpoint whose node is not discovered yet (rmw_dds_common)."""
+
+
 def publisher_nodes(node: Any, topic: str) -> dict[bytes, str]:
-    """GID -> fully qualified node name of every publisher on ``topic`` that the graph knows."""
+    """GID -> fully qualified node name of every publisher on ``topic`` whose node the graph knows
+    (an endpoint is discovered a moment before the name of its node)."""
     out = {}
     for info in node.get_publishers_info_by_topic(topic):
+        if info.node_name == UNKNOWN_NODE_NAME:
+            continue
         namespace = info.node_namespace.rstrip("/")
         out[endpoint_gid(info.endpoint_gid)] = f"{namespace}/{info.node_name}"
     return out

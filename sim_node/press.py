@@ -248,6 +248,7 @@ class Pairing:
         if self.agent_node or self.paired is not None:
             return []
         self.paired = sender
+        self.intruders.discard(sender)  # refused while the graph did not know its node yet
         self._name(sender, publishers)
         return [Log("info", f"paired with the agent {self.describe(sender)}")]
 
