@@ -85,3 +85,29 @@ def test_a_second_agent_on_a_held_checkpoint_exits_2_naming_file_and_holder(tmp_
     third = spawn("third", agent_args("-p", f"checkpoint_path:={checkpoint}"))
     assert third.wait_for_output("agent ready", 90), "released when the holder exits"
     assert third.stop() == 0
+
+
+def test_with_a_key_foreign_unsigned_weights_change_nothing_and_signed_ones_apply(ros_node, spawn, tmp_path):
+    key = tmp_path / "weights.key"
+    key.write_text("0123456789abcdef0123456789abcdef\n")
+    key.chmod(0o600)
+    active: list[dict] = []
+    ros_node.create_subscription(Float64MultiArray, ACTIVE_WEIGHTS.name,
+                                 lambda m: active.append(from_msg(ACTIVE_WEIGHTS, m)), qos_for(ACTIVE_WEIGHTS))
+    agent = spawn("agent", agent_args("-p", f"weights_key_file:={key}"))
+    press = spawn("press", python_module_command("sim_node.node"))
+    assert ros_node.spin_until(lambda: bool(active), 90), agent.output()[-2000:]
+    intruder = ros_node.create_publisher(Float64MultiArray, WEIGHTS.name, qos_for(WEIGHTS))
+    assert ros_node.spin_until(lambda: intruder.get_subscription_count() >= 1, 30)
+    msg = Float64MultiArray()
+    msg.data = [1e-6, 1e6]
+    intruder.publish(msg)
+    assert agent.wait_for_output("rejected weights from /morl/weights: ", 30), agent.output()[-2000:]
+    frozen = set_parameters(ros_node, "/agent", [Parameter("w_thickness", value=9.0)])
+    assert not frozen[0].successful and "signed weights only" in frozen[0].reason
+    signer = spawn("reconfigure", python_module_command("morl_control.ros.reconfigure", "--w-infeed", "3",
+                                                        "--w-thickness", "7", "--key-file", str(key)))
+    assert signer.wait(60) == 0, signer.output()
+    assert ros_node.spin_until(lambda: (active[-1]["w_infeed"], active[-1]["w_thickness"]) == (3.0, 7.0), 30)
+    assert all((a["w_infeed"], a["w_thickness"]) in ((5.0, 5.0), (3.0, 7.0)) for a in active), active
+    assert agent.stop() == 0 and press.stop() == 0
