@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from morl_interfaces.facts import N_STAGES
 from morl_interfaces.topics import PRESS_DESCRIPTION, MessageError
@@ -43,7 +44,7 @@ def parse_press_description(text: str) -> dict[str, Any]:
     if (not isinstance(levels, list) or not levels
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in levels)
             or not all(math.isfinite(v) and v > 0 for v in levels)
-            or any(b <= a for a, b in zip(levels, levels[1:]))):
+            or any(b <= a for a, b in zip(levels, levels[1:], strict=False))):
         raise MessageError(f"{where}: bhf_levels_kN must be positive finite numbers in increasing order, "
                            f"got {levels!r}")
     stages = data["n_stages"]

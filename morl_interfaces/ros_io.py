@@ -11,8 +11,9 @@ import argparse
 import ctypes
 import os
 import sys
+from collections.abc import Callable, Mapping, MutableMapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Mapping, MutableMapping, Sequence
+from typing import Any
 
 import rclpy
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -26,7 +27,6 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from morl_interfaces.topics import ALL_TOPICS, MessageError, QosSpec, TopicSpec
 from morl_interfaces.topics import LATCHED_QOS as LATCHED_SPEC
-from morl_interfaces.topics import LATEST_QOS as LATEST_SPEC
 from morl_interfaces.topics import STREAM_QOS as STREAM_SPEC
 
 _HISTORY = {"keep_last": HistoryPolicy.KEEP_LAST, "keep_all": HistoryPolicy.KEEP_ALL}
@@ -123,7 +123,8 @@ def security_plugins_missing() -> bool:
         return False
     marker = b"doesn't have the security libraries"
     library_dirs = [Path(rclpy.__file__).resolve().parents[3]]
-    library_dirs += [Path(prefix) / "lib" for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if prefix]
+    prefixes = os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)
+    library_dirs += [Path(prefix) / "lib" for prefix in prefixes if prefix]
     for directory in library_dirs:
         library = directory / "librmw_fastrtps_shared_cpp.so"
         if library.is_file():

@@ -16,8 +16,8 @@ import os
 import stat
 import struct
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Callable, Mapping
 
 from morl_interfaces.facts import WEIGHT_FIELDS
 from morl_interfaces.topics import SIGNATURE_FIELDS
@@ -63,7 +63,7 @@ def _mac(key: bytes, w_infeed: float, w_thickness: float, sequence: int, stamp_m
     return struct.unpack(">8I", hmac.new(key, payload, hashlib.sha256).digest())
 
 
-def _check_counter(name: str, value: int) -> int:
+def _check_counter(name: str, value: float) -> int:
     if isinstance(value, bool) or int(value) != value or not 0 <= value <= MAX_COUNTER:
         raise SignatureError(f"{name} must be an integer in [0, 2**64), got {value!r}")
     return int(value)
@@ -74,7 +74,7 @@ def sign_weights(key: bytes, w_infeed: float, w_thickness: float, sequence: int,
     sequence, stamp_ms = _check_counter("sequence", sequence), _check_counter("stamp_ms", stamp_ms)
     values: dict[str, float] = {WEIGHT_FIELDS[0]: float(w_infeed), WEIGHT_FIELDS[1]: float(w_thickness),
                                 "sequence": sequence, "stamp_ms": stamp_ms}
-    values.update(zip(MAC_FIELDS, _mac(key, w_infeed, w_thickness, sequence, stamp_ms)))
+    values.update(zip(MAC_FIELDS, _mac(key, w_infeed, w_thickness, sequence, stamp_ms), strict=True))
     return values
 
 

@@ -12,20 +12,38 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import rclpy
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
 from morl_interfaces.description import press_description
+from morl_interfaces.ros_io import (
+    SenderSubscription,
+    discovery_summary,
+    from_msg,
+    init_node_process,
+    publisher_nodes,
+    qos_for,
+    qos_profile,
+    to_msg,
+)
 from morl_interfaces.ros_qos import QOS_OVERRIDE_PREFIX, overridable
-from morl_interfaces.ros_io import (SenderSubscription, discovery_summary, from_msg, init_node_process, publisher_nodes,
-                                    qos_for, qos_profile, to_msg)
-from morl_interfaces.topics import LATCHED_QOS as LATCHED_QOS_SPEC
 from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, PRESS_DESCRIPTION, STATUS, MessageError
-from sim_node.press import (BACKENDS, PRESS_PARAMETERS, Log, PressConfigError, PressProtocol, PressSettings, Publish,
-                            deep_merge, nest_dotted)
+from morl_interfaces.topics import LATCHED_QOS as LATCHED_QOS_SPEC
+from sim_node.press import (
+    BACKENDS,
+    PRESS_PARAMETERS,
+    Log,
+    PressConfigError,
+    PressProtocol,
+    PressSettings,
+    Publish,
+    deep_merge,
+    nest_dotted,
+)
 
 ROS_BUILTIN_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
 PROCESS_PREFIX = "process"

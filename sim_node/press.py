@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +45,8 @@ PRESS_PARAMETERS: dict[str, tuple[Any, str]] = {
     "process_config_path": ("", "YAML file of sim_node.process.ProcessConfig; empty = defaults"),
     "backend": ("fast", "fast (the reduced model, milliseconds) | fem (CalculiX, minutes per stage; lockstep only)"),
     "fem_config_path": ("", "backend fem: YAML of FE-only settings (mesh, solver); empty = the defaults"),
-    "fem_cache_dir": ("", "backend fem: FE result cache directory; empty = $MORL_FEM_CACHE or ~/.cache/morl_control/fem"),
+    "fem_cache_dir": ("", "backend fem: FE result cache directory; empty = $MORL_FEM_CACHE or "
+                          "~/.cache/morl_control/fem"),
 }
 STATUS_GRACE_S = 1.0
 """With ``first_episode: -1``: a controller without a ``morl/status`` publisher this long gets episode 0."""
@@ -91,7 +93,7 @@ class PressSettings:
     agent_node: str = ""
 
     @classmethod
-    def from_parameters(cls, values: Mapping[str, Any], bhf_levels_kN: Sequence[float]) -> "PressSettings":
+    def from_parameters(cls, values: Mapping[str, Any], bhf_levels_kN: Sequence[float]) -> PressSettings:
         if values["mode"] not in MODES:
             raise PressConfigError(f"parameter mode must be one of {MODES}, got {values['mode']!r}")
         episodes = _integer(values, "episodes", 0)
@@ -144,10 +146,10 @@ def deep_merge(base: dict[str, Any], override: Mapping[str, Any]) -> dict[str, A
     return out
 
 
-def observation_values(episode: int, stage: int, row: Sequence[float]) -> dict[str, float]:
+def observation_values(episode: int, stage: int, row: Sequence[float] | np.ndarray) -> dict[str, float]:
     """The ``press/observation`` fields, in topic order, of one observation row."""
     values: dict[str, float] = {"episode": episode, "stage": stage}
-    values.update({name: float(v) for name, v in zip(OBSERVATION.fields[2:], row)})
+    values.update({name: float(v) for name, v in zip(OBSERVATION.fields[2:], row, strict=True)})
     return {name: values[name] for name in OBSERVATION.fields}
 
 
@@ -269,6 +271,10 @@ class PressProtocol:
         self.process = process
         self.clock = clock
         self.n_stages = n_stages
+        safe_action = level_index(settings.safe_bhf_kN, self.levels_kN)
+        if safe_action is None:
+            raise PressConfigError(f"safe_bhf_kN={settings.safe_bhf_kN} is not one of the BHF levels {self.levels_kN}")
+        self._safe_action = safe_action
         self.pairing = Pairing(settings.agent_node, max(settings.resend_s, 1.0))
         self.started_at = clock()
         self.running_since: float | None = None
@@ -284,7 +290,7 @@ class PressProtocol:
         self.deadline_misses = 0
         self._matched_since: float | None = None
         self._announced = False
-        self._row: np.ndarray | None = None
+        self._row = np.zeros(len(OBSERVATION.fields) - 2)
         self._accepted: int | None = None
         self._deadline = 0.0
         self._opened_at = 0.0
@@ -304,16 +310,18 @@ class PressProtocol:
 
     def on_command(self, command: Mapping[str, float], sender: bytes, publishers: Publishers) -> list[Output]:
         """A decoded ``press/bhf_command`` from the publisher with GID ``sender``."""
-        admitted, out = self.pairing.admits(sender, publishers, self.clock())
+        admitted, logs = self.pairing.admits(sender, publishers, self.clock())
+        out: list[Output] = list(logs)
         if not admitted:
-            return list(out)
+            return out
         if not self.pending:
             return out + self._reject(f"command for episode {command['episode']} stage {command['stage']} "
                                       f"while no stage is pending")
         action, reason = check_command(command, self.episode, self.stage, self.levels_kN)
         if action is None:
             # A repeat of the command already taken for this stage is a benign duplicate.
-            duplicate = (command["episode"], command["stage"]) == (self.episode, self.stage) and self._accepted is not None
+            same_stage = (command["episode"], command["stage"]) == (self.episode, self.stage)
+            duplicate = same_stage and self._accepted is not None
             return out + ([] if duplicate else self._reject(reason))
         out += self.pairing.accepted(sender, publishers)
         if self._accepted is None:
@@ -323,7 +331,7 @@ class PressProtocol:
         return out
 
     def on_malformed(self, reason: str) -> list[Output]:
-        """A command that does not decode (its sender is not trusted with a log line each: counted)."""
+        """A command that does not decode: rejected and counted."""
         return self._reject(f"malformed command: {reason}")
 
     def tick(self, controller_matched: bool = True, status_publishers: int = 0) -> list[Output]:
@@ -347,7 +355,7 @@ class PressProtocol:
             out: list[Output] = [Log("warning", f"episode {self.episode} stage {self.stage}: no command within "
                                                 f"{self.settings.period_s:g} s, holding safe BHF "
                                                 f"{self.settings.safe_bhf_kN:g} kN")]
-            return out + self._advance(level_index(self.settings.safe_bhf_kN, self.levels_kN))
+            return out + self._advance(self._safe_action)
         if now - self._last_sent < self.settings.resend_s:
             return []
         self._last_sent = now

@@ -226,8 +226,10 @@ def test_press_restarted_with_defaults_continues_from_the_agent_status(graph, sp
 def test_the_command_subscription_takes_the_standard_qos_overrides(graph, spawn):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    agent = FakeAgent(graph("best_effort_agent"), command_qos=QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
-    press = spawn("press", press_args("episodes:=2", "qos_overrides./press/bhf_command.subscription.reliability:=best_effort"))
+    best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    agent = FakeAgent(graph("best_effort_agent"), command_qos=best_effort)
+    override = "qos_overrides./press/bhf_command.subscription.reliability:=best_effort"
+    press = spawn("press", press_args("episodes:=2", override))
     assert graph.spin_until(lambda: len(agent.results) >= 2, 40), press.output()[-2000:]
     assert press.wait(20) == 0
 

@@ -10,8 +10,17 @@ from hypothesis import strategies as st
 
 from morl_interfaces.facts import DEFAULT_BHF_LEVELS_KN, N_STAGES
 from morl_interfaces.topics import EPISODE_RESULT, OBSERVATION
-from sim_node.press import (PRESS_PARAMETERS, STALL_RESENDS, STATUS_GRACE_S, STATUS_WAIT_S, Log, PressConfigError,
-                            PressProtocol, PressSettings, Publish)
+from sim_node.press import (
+    PRESS_PARAMETERS,
+    STALL_RESENDS,
+    STATUS_GRACE_S,
+    STATUS_WAIT_S,
+    Log,
+    PressConfigError,
+    PressProtocol,
+    PressSettings,
+    Publish,
+)
 from sim_node.process import DeepDrawingProcess, ProcessConfig
 
 LEVELS = list(DEFAULT_BHF_LEVELS_KN)
@@ -98,7 +107,8 @@ def test_wrong_commands_are_rejected_with_a_reason_and_duplicates_are_benign():
     cases = [({"stage": 3}, "waits for episode 0 stage 0"), ({"episode": 9}, "waits for episode 0 stage 0"),
              ({"bhf": 50.0}, "is not one of the levels")]
     for change, reason in cases:
-        out = command(protocol, graph, change.get("bhf", 40.0), episode=change.get("episode"), stage=change.get("stage"))
+        out = command(protocol, graph, change.get("bhf", 40.0), episode=change.get("episode"),
+                      stage=change.get("stage"))
         assert reason in logs(out, "warning")[0] and not published(out, OBSERVATION.name)
     assert protocol.rejected_commands == 4 and (protocol.episode, protocol.stage) == (0, 0)
     command(protocol, graph, 40.0)

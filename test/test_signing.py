@@ -8,8 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from morl_interfaces.signing import (MIN_KEY_BYTES, KeyFileError, SignatureError, WeightsVerifier, load_key,
-                                     sign_weights)
+from morl_interfaces.signing import MIN_KEY_BYTES, KeyFileError, SignatureError, WeightsVerifier, load_key, sign_weights
 from morl_interfaces.topics import SIGNATURE_FIELDS, WEIGHTS
 
 KEY = b"0123456789abcdef0123456789abcdef"
@@ -110,8 +109,9 @@ def test_load_key_refuses_unusable_files_with_one_line(tmp_path):
 def test_reconfigure_signs_with_a_growing_sequence(ros_node, spawn, tmp_path):
     from std_msgs.msg import Float64MultiArray
 
-    from conftest import python_module_command
     from morl_interfaces.ros_io import from_msg, qos_for
+
+    from conftest import python_module_command
 
     received = []
     ros_node.create_subscription(Float64MultiArray, WEIGHTS.name, lambda m: received.append(from_msg(WEIGHTS, m)),
@@ -123,7 +123,8 @@ def test_reconfigure_signs_with_a_growing_sequence(ros_node, spawn, tmp_path):
             "morl_control.ros.reconfigure", "--w-infeed", str(w_infeed), "--w-thickness", "6", "--no-wait",
             "--key-file", str(path)))
         assert proc.wait(30) == 0, proc.output()
-        assert ros_node.spin_until(lambda: len(received) == int(w_infeed / 2), 20), proc.output()
+        count = int(w_infeed / 2)
+        assert ros_node.spin_until(lambda count=count: len(received) == count, 20), proc.output()
         assert check.verify(received[-1]) == (w_infeed, 6.0)
         assert "signed (sequence" in proc.output()
     with pytest.raises(SignatureError, match="replayed"):
@@ -137,4 +138,5 @@ def test_reconfigure_with_an_unusable_key_file_exits_2_with_one_line(spawn, tmp_
     proc = spawn("reconfigure", python_module_command(
         "morl_control.ros.reconfigure", "--w-infeed", "2", "--w-thickness", "6", "--key-file", str(path)))
     assert proc.wait(30) == 2
-    assert proc.output().strip() == f"reconfigure: key file {path} is accessible to every user (mode 644); chmod 600 {path}"
+    expected = f"reconfigure: key file {path} is accessible to every user (mode 644); chmod 600 {path}"
+    assert proc.output().strip() == expected

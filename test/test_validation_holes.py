@@ -52,11 +52,13 @@ def test_press_with_an_infinite_resend_or_a_fractional_seed(tmp_path, values, li
 
 def test_morl_run_names_a_missing_params_file(tmp_path):
     schedule = tmp_path / "run.yaml"
-    schedule.write_text(yaml.safe_dump({"press_params": "missing_press.yaml", "agent_params": str(REPO / "config" / "agent.yaml"),
+    schedule.write_text(yaml.safe_dump({"press_params": "missing_press.yaml",
+                                        "agent_params": str(REPO / "config" / "agent.yaml"),
                                         "tasks": [{"w_infeed": 5, "w_thickness": 5, "episodes": 10}]}))
     code, lines = run(["-m", "morl_control.ros.run", "--schedule", str(schedule), "--out", str(tmp_path / "out")],
                       tmp_path)
-    assert code == 2 and lines == [f"morl-run: {schedule}: press_params {tmp_path / 'missing_press.yaml'} does not exist"]
+    missing = tmp_path / "missing_press.yaml"
+    assert code == 2 and lines == [f"morl-run: {schedule}: press_params {missing} does not exist"]
     assert not (tmp_path / "out").exists()
 
 

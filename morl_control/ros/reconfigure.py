@@ -10,13 +10,10 @@ for an agent that has the same key configured. Exit status: 0 confirmed (or sent
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
-
-import numpy as np
 
 from morl_interfaces.scalarization import check_weights, same_preference
 from morl_interfaces.signing import KeyFileError, load_key, sign_weights
@@ -39,9 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     import rclpy
     from rclpy.utilities import remove_ros_args
+    from std_msgs.msg import Float64MultiArray
 
     from morl_interfaces.ros_io import discovery_summary, from_msg, init_node_process, qos_for, to_msg
-    from std_msgs.msg import Float64MultiArray
 
     argv = list(sys.argv if argv is None else ["reconfigure", *argv])
     parser = build_parser()

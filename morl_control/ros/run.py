@@ -18,9 +18,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import yaml
 
@@ -60,7 +61,7 @@ class RunSchedule:
         return starts
 
     @classmethod
-    def from_yaml(cls, path: Path) -> "RunSchedule":
+    def from_yaml(cls, path: Path) -> RunSchedule:
         try:
             data = yaml.safe_load(Path(path).read_text())
         except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
