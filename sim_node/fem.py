@@ -29,9 +29,10 @@ import signal
 import subprocess
 import tempfile
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -142,7 +143,7 @@ class FemConfig:
     process: Process = field(default_factory=Process)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any] | None) -> "FemConfig":
+    def from_dict(cls, data: Mapping[str, Any] | None) -> FemConfig:
         """Defaults overridden by `data` ({section: {key: value}}); unknown keys raise FemConfigError."""
         data = dict(data or {})
         sections = {f.name: f for f in dataclasses.fields(cls)}
@@ -166,7 +167,7 @@ class FemConfig:
         return config
 
     @classmethod
-    def from_yaml(cls, path: str | os.PathLike) -> "FemConfig":
+    def from_yaml(cls, path: str | os.PathLike) -> FemConfig:
         """Read a YAML file holding the sections at top level or under a `fem:` key."""
         import yaml
 
@@ -203,7 +204,8 @@ class FemConfig:
             "geometry.blank_radius_mm": g.blank_radius_mm, "geometry.sheet_thickness_mm": g.sheet_thickness_mm,
             "geometry.punch_radius_mm": g.punch_radius_mm, "geometry.punch_edge_radius_mm": g.punch_edge_radius_mm,
             "geometry.die_edge_radius_mm": g.die_edge_radius_mm, "geometry.holder_round_mm": g.holder_round_mm,
-            "material.youngs_modulus_MPa": mat.youngs_modulus_MPa, "mesh.tool_facet_straight_mm": m.tool_facet_straight_mm,
+            "material.youngs_modulus_MPa": mat.youngs_modulus_MPa,
+            "mesh.tool_facet_straight_mm": m.tool_facet_straight_mm,
             "mesh.tool_facet_round_mm": m.tool_facet_round_mm, "mesh.tool_layer_mm": m.tool_layer_mm,
             "solver.contact_stiffness_N_per_mm3": s.contact_stiffness_N_per_mm3,
             "solver.max_increment_mm": s.max_increment_mm, "solver.timeout_s": s.timeout_s,
@@ -238,8 +240,8 @@ class FemConfig:
                                               thickness_best_mm=thick, scale=self.process.reward_scale)
 
     @classmethod
-    def for_process(cls, process_config: "reference_process.ProcessConfig",
-                    overrides: Mapping[str, Any] | None = None) -> "FemConfig":
+    def for_process(cls, process_config: reference_process.ProcessConfig,
+                    overrides: Mapping[str, Any] | None = None) -> FemConfig:
         """The FE config of the process a fast-model config describes, plus FE-only `overrides`
         (mesh, solver, blank-holder profile, max_thinning); overriding a shared value is refused."""
         shared = _shared_sections(process_config)
@@ -253,14 +255,14 @@ class FemConfig:
             data[section] = {**data.get(section, {}), **values}
         return cls.from_dict(data)
 
-    def require_process(self, process_config: "reference_process.ProcessConfig", what: str = "the FE config") -> None:
+    def require_process(self, process_config: reference_process.ProcessConfig, what: str = "the FE config") -> None:
         """Raise FemConfigError listing the mismatches when this FE config is of another process."""
         mismatches = self.reference_mismatches(process_config)
         if mismatches:
             raise FemConfigError(f"{what} describes another process than the fast model's config: "
                                  + "; ".join(mismatches))
 
-    def reference_mismatches(self, process_config: "reference_process.ProcessConfig") -> list[str]:
+    def reference_mismatches(self, process_config: reference_process.ProcessConfig) -> list[str]:
         """The shared settings (geometry, material, schedule, reward bounds) where this FE config and a
         fast-model config describe different processes, as 'section.key: fe vs process' lines."""
         mine = self.to_dict()
@@ -280,7 +282,7 @@ def _plain_list(value: Any) -> Any:
     return [float(v) for v in value] if isinstance(value, (list, tuple)) else value
 
 
-def _shared_sections(pc: "reference_process.ProcessConfig") -> dict[str, dict[str, Any]]:
+def _shared_sections(pc: reference_process.ProcessConfig) -> dict[str, dict[str, Any]]:
     """The FE config values that a fast-model ProcessConfig fixes (same process, other names)."""
     g, m, sch, r = pc.geometry, pc.material, pc.schedule, pc.reward
     return {
@@ -342,7 +344,7 @@ def _blank_node_id(i: int, j: int, n_thickness: int) -> int:
 def _polyline(points: list[tuple[float, float]], step: float) -> list[tuple[float, float]]:
     """Straight segments between `points`, each split into facets no longer than `step` (end excluded)."""
     out = []
-    for (x0, y0), (x1, y1) in zip(points[:-1], points[1:]):
+    for (x0, y0), (x1, y1) in zip(points[:-1], points[1:], strict=True):
         n = max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / step - 1e-9))
         out.extend((x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n) for k in range(n))
     return out
@@ -414,7 +416,7 @@ def build_model(config: FemConfig) -> Model:
     # Surfaces in material coordinates: bottom faces (S1) touch the die, top faces (S3) punch or holder.
     split_radius = 0.5 * (g.punch_radius_mm + g.die_opening_radius_mm)
     bottom, top_punch, top_holder = [], [], []
-    for (e, _conn), (i, j) in zip(blank_elements, ((i, j) for i in range(nr) for j in range(nt))):
+    for (e, _conn), (i, j) in zip(blank_elements, ((i, j) for i in range(nr) for j in range(nt)), strict=False):
         x_mid = g.blank_radius_mm * (i + 0.5) / nr
         if j == 0:
             bottom.append((e, "S1"))
@@ -432,9 +434,9 @@ def build_model(config: FemConfig) -> Model:
         front_ids = list(range(next_node, next_node + len(pts)))
         back_ids = list(range(next_node + len(pts), next_node + 2 * len(pts)))
         next_node += 2 * len(pts)
-        for nid, xy in zip(front_ids, pts):
+        for nid, xy in zip(front_ids, pts, strict=True):
             model.nodes[nid] = (float(xy[0]), float(xy[1]))
-        for nid, xy in zip(back_ids, offset):
+        for nid, xy in zip(back_ids, offset, strict=True):
             model.nodes[nid] = (float(xy[0]), float(xy[1]))
         elements, faces = [], []
         for k in range(len(pts) - 1):
@@ -455,7 +457,7 @@ def flow_curve(material: Material) -> list[tuple[float, float]]:
     """(yield stress MPa, plastic strain) pairs of the Ludwik curve, denser at small strains."""
     strains = material.max_plastic_strain * np.linspace(0.0, 1.0, material.flow_curve_points) ** 2
     stress = material.ludwik_a_MPa + material.ludwik_b_MPa * strains ** material.ludwik_n
-    return [(float(s), float(e)) for s, e in zip(stress, strains)]
+    return [(float(s), float(e)) for s, e in zip(stress, strains, strict=True)]
 
 
 # ------------------------------------------------------------------------------------------- deck
@@ -493,7 +495,7 @@ def build_input_deck(bhf_schedule_kN: Sequence[float], friction: float, config: 
     config = config or FemConfig()
     schedule = validate_schedule(bhf_schedule_kN, friction, config)
     model = build_model(config)
-    g, s, p, mat = config.geometry, config.solver, config.process, config.material
+    s, p, mat = config.solver, config.process, config.material
     lines = ["*HEADING", title, "*NODE"]
     lines += [f"{nid}, {x:.9g}, {y:.9g}" for nid, (x, y) in sorted(model.nodes.items())]
     for name, elements in model.elements.items():
@@ -794,7 +796,7 @@ class FemResult:
                 "transient": self.transient}
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "FemResult":
+    def from_dict(cls, data: Mapping[str, Any]) -> FemResult:
         try:
             return cls(bhf_schedule_kN=[float(v) for v in data["bhf_schedule_kN"]], friction=float(data["friction"]),
                        observations=np.asarray(data["observations"], dtype=float),
@@ -824,7 +826,7 @@ def observables_from_states(states: Sequence[StageState], bhf_schedule_kN: Seque
     grid = model.blank_grid
     assert grid is not None
     rows = [[0.0, 0.0, 0.0, config.process.pre_stage_bhf_kN]]
-    for state, bhf in zip(states[1:], bhf_schedule_kN):
+    for state, bhf in zip(states[1:], bhf_schedule_kN, strict=False):
         ux = np.array([state.blank_displacement[int(n)][0] for n in grid.ravel() if n])
         # Blank holder offset relative to its seated position, clipped like the reference wrapper.
         offset = max(state.holder_uy_mm - states[0].holder_uy_mm, -0.25)
@@ -997,7 +999,7 @@ class FemProcess:
     `info['message']` holds the solver's message (never a number in place of a result).
     """
 
-    def __init__(self, process_config: "reference_process.ProcessConfig | None" = None,
+    def __init__(self, process_config: reference_process.ProcessConfig | None = None,
                  fem_config: FemConfig | None = None, seed: int | None = None,
                  cache_dir: str | os.PathLike | None = None, workdir: str | os.PathLike | None = None) -> None:
         self.config = process_config or reference_process.ProcessConfig()

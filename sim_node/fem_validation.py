@@ -16,9 +16,10 @@ import math
 import re
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -203,8 +204,8 @@ def produce_dataset(out: str | Path, limit: int | None = None, n_random: int = 3
         for k, run in enumerate(todo):
             record(k, run, fem.FemResult.from_dict(_solve_planned(run, base.to_dict(), cache_dir)))
         return rows
-    from concurrent.futures import ProcessPoolExecutor, as_completed
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(_solve_planned, run, base.to_dict(), cache_dir): run for run in todo}
         try:
@@ -369,7 +370,7 @@ def plot_pareto(rows: Sequence[dict[str, Any]], path: Path, process_configs: dic
         schedules = np.concatenate([schedules[picked], own])
     fig, ax = plt.subplots(figsize=(6.5, 5))
     fronts = {}
-    for (label, config), colour in zip(process_configs.items(), ("r", "m", "g", "c")):
+    for (label, config), colour in zip(process_configs.items(), ("r", "m", "g", "c"), strict=False):
         points = simulate_schedules(schedules, np.full(len(schedules), PARETO_FRICTION), config)["rewards"]
         ax.scatter(points[:, 0], points[:, 1], s=2, c=colour, alpha=0.15)
         front = points[pareto_mask(points)]
@@ -446,7 +447,7 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
 
     def config_for(x: np.ndarray):
         data = base.to_dict()
-        data["calibration"] = {**data["calibration"], **{n: float(v) for n, v in zip(names, x)}}
+        data["calibration"] = {**data["calibration"], **{n: float(v) for n, v in zip(names, x, strict=True)}}
         return ProcessConfig.from_dict(data)
 
     def residuals(x: np.ndarray) -> np.ndarray:
@@ -458,7 +459,8 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
         for name in REWARD_TERMS:
             parts.append((np.asarray(fast[name]) - _array(good, name)) / 10.0)
         names = OBSERVABLES + END_QUANTITIES + REWARD_TERMS
-        return np.concatenate([weights[n] * p / math.sqrt(p.size / len(good)) for n, p in zip(names, parts)])
+        return np.concatenate([weights[n] * p / math.sqrt(p.size / len(good))
+                               for n, p in zip(names, parts, strict=True)])
 
     # Local fits from the shipped coefficients and from seeded random points: the best one wins.
     rng = np.random.default_rng(0)
@@ -469,7 +471,8 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
         # the shipped point stay in its basin: a population search finds the others.
         from scipy.optimize import differential_evolution
 
-        search = differential_evolution(lambda x: float(np.sum(residuals(x) ** 2)), list(zip(lo, hi)), seed=0,
+        bounds = list(zip(lo, hi, strict=True))
+        search = differential_evolution(lambda x: float(np.sum(residuals(x) ** 2)), bounds, seed=0,
                                         maxiter=global_iterations, popsize=10, init="sobol", polish=False,
                                         x0=np.clip(start, lo, hi), tol=1e-8)
         starts.insert(0, search.x)
@@ -477,7 +480,8 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
     fits = [least_squares(residuals, x0, bounds=(lo, hi), diff_step=0.05, max_nfev=max_nfev) for x0 in starts]
     fit = min(fits, key=lambda f: f.cost)
     fitted = config_for(fit.x)
-    return fitted, {"coefficients": dict(zip(names, map(float, fit.x))), "start": dict(zip(names, map(float, start))),
+    return fitted, {"coefficients": dict(zip(names, map(float, fit.x), strict=True)),
+                    "start": dict(zip(names, map(float, start), strict=True)),
                     "cost_before": float(0.5 * np.sum(residuals(start) ** 2)), "cost_after": float(fit.cost),
                     "nfev": int(sum(f.nfev for f in fits)) + global_nfev, "starts": n_starts,
                     "global_iterations": global_iterations,
@@ -519,19 +523,21 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
     out.mkdir(parents=True, exist_ok=True)
     usable = [r for r in rows if solved(r) and r["kind"] != "mesh_check"]
     report: dict[str, Any] = {"runs": len(rows), "usable_runs": len(usable),
-                              "failed_runs": [{"run_id": r["run_id"], "message": r["message"]} for r in rows if r["failed"]],
+                              "failed_runs": [{"run_id": r["run_id"], "message": r["message"]}
+                                              for r in rows if r["failed"]],
                               "mesh_convergence": mesh_convergence(rows)}
     configs = {"before": process_config}
     if calibrated_config is not None:
         if do_calibrate:
             raise ValueError("give either a calibrated config or do_calibrate, not both")
         configs["after"] = calibrated_config
-        report["calibration"] = {"coefficients": calibrated_config.to_dict()["calibration"], "fit_kinds": list(fit_kinds),
-                                 "hold_out": hold_out, "refitted": False}
+        report["calibration"] = {"coefficients": calibrated_config.to_dict()["calibration"],
+                                 "fit_kinds": list(fit_kinds), "hold_out": hold_out, "refitted": False}
     if do_calibrate and usable:
         fit_rows = [r for r in usable if in_fit(r)]
         if not fit_rows:
-            raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} outside hold_out {hold_out!r} to calibrate on")
+            raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} outside hold_out {hold_out!r} "
+                               "to calibrate on")
         fitted, info = calibrate(fit_rows, process_config, max_nfev=max_nfev, n_starts=n_starts,
                                  global_iterations=global_iterations, start_config=start_config)
         info["fit_kinds"], info["hold_out"] = list(fit_kinds), hold_out
@@ -545,7 +551,8 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
             Path(calibrated_path).write_text(
                 f"# Fast-model coefficients fitted to the CalculiX dataset {data_dir} (FE config "
                 f"{fe_config.fingerprint()}) by morl-fe-validate --calibrate:\n# {info['runs_used']} runs of kinds "
-                f"{list(fit_kinds)} (held out: {hold_out or 'none'}), cost {info['cost_before']:.4g} -> {info['cost_after']:.4g}. Report: {out}/validation.md\n"
+                f"{list(fit_kinds)} (held out: {hold_out or 'none'}), cost {info['cost_before']:.4g} -> "
+                f"{info['cost_after']:.4g}. Report: {out}/validation.md\n"
                 + yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
     for label, config in configs.items():
         if not usable:
@@ -586,7 +593,8 @@ def _markdown(report: dict[str, Any]) -> str:
         lines += [f"## {label} calibration", "", "| quantity | mean abs | max abs | mean rel | max rel |",
                   "| --- | --- | --- | --- | --- |"]
         for name, e in part["errors"].items():
-            lines.append(f"| {name} | {e['mean_abs']:.4g} | {e['max_abs']:.4g} | {e['mean_rel']:.1%} | {e['max_rel']:.1%} |")
+            lines.append(f"| {name} | {e['mean_abs']:.4g} | {e['max_abs']:.4g} | {e['mean_rel']:.1%} | "
+                         f"{e['max_rel']:.1%} |")
         fa = part["failure_agreement"]
         lines += ["", f"Mean reward error: {part['mean_reward_error_points']:.2f} points; "
                       f"all trends agree: {part['trends_agree']}; failed parts: FE {fa['fe_failed']}, "
@@ -594,7 +602,8 @@ def _markdown(report: dict[str, Any]) -> str:
         if part.get("held_out"):
             ho = part["held_out"]
             lines += [f"Held out of the fit ({ho['runs']} runs): mean reward error "
-                      f"{ho['mean_reward_error_points']:.2f} points", "", "| quantity | mean abs | max abs | mean rel | max rel |",
+                      f"{ho['mean_reward_error_points']:.2f} points", "",
+                      "| quantity | mean abs | max abs | mean rel | max rel |",
                       "| --- | --- | --- | --- | --- |"]
             for name, e in ho["errors"].items():
                 lines.append(f"| {name} | {e['mean_abs']:.4g} | {e['max_abs']:.4g} | {e['mean_rel']:.1%} | "
