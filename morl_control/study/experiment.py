@@ -29,15 +29,17 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
 
+from morl_interfaces.facts import N_STAGES
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
-from morl_interfaces.facts import N_STAGES  # noqa: E402
 N_OBS = 4
 EXECUTORS = ("local", "ray")
 LEARNER_VARIANTS = ("morl", "baseline", "relabelled", "weight_conditioned")
@@ -133,7 +135,8 @@ class StudyConfig:
         if self.distinct_consecutive and self.tasks_per_sequence > 1 and len(set(self.w_thickness_choices)) < 2:
             raise StudyConfigError("study config 'distinct_consecutive' needs at least two 'w_thickness_choices'")
         if self.baseline_tasks not in ("all", "first"):
-            raise StudyConfigError(f"study config 'baseline_tasks' must be 'all' or 'first', got {self.baseline_tasks!r}")
+            raise StudyConfigError(f"study config 'baseline_tasks' must be 'all' or 'first', "
+                                   f"got {self.baseline_tasks!r}")
         if self.executor not in EXECUTORS:
             raise StudyConfigError(f"study config 'executor' must be one of {list(EXECUTORS)}, got {self.executor!r}")
         if not self.variants:
@@ -149,7 +152,7 @@ class StudyConfig:
         self.process_config()  # raises for a bad process section
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "StudyConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> StudyConfig:
         """Config from a mapping (a top-level ``study:`` section plus ``variants``, ``learner``, ``process``,
         or all keys flat). Missing required or unknown keys raise StudyConfigError naming them."""
         if not isinstance(data, Mapping):
@@ -204,7 +207,7 @@ class StudyConfig:
             raise StudyConfigError(f"study config: {exc}") from None
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "StudyConfig":
+    def from_yaml(cls, path: str | Path) -> StudyConfig:
         try:
             data = yaml.safe_load(Path(path).read_text())
         except (OSError, yaml.YAMLError) as exc:
@@ -224,7 +227,7 @@ class StudyConfig:
                 "learner": dict(self.learner),
                 "process": copy.deepcopy(self.process) if not isinstance(self.process, str) else self.process}
 
-    def replace(self, **changes: Any) -> "StudyConfig":
+    def replace(self, **changes: Any) -> StudyConfig:
         data = self.to_dict()
         for key, value in changes.items():
             if key in data["study"]:
@@ -367,9 +370,8 @@ class _Recorder:
 def _greedy_evaluation(learner, config: StudyConfig, experiments: Sequence[int], position: int, task_episode: int,
                        process_config, oracle: Callable[[tuple[float, float]], float]) -> dict[str, np.ndarray]:
     """Goal policy of each learner on ``eval_episodes`` fresh episodes, paired across variants."""
-    from sim_node.process import DeepDrawingProcess, sample_friction
-
     from morl_interfaces.scalarization import harmonic_mean
+    from sim_node.process import DeepDrawingProcess, sample_friction
 
     k, n = len(experiments), config.eval_episodes
     friction = np.zeros((k, n))
@@ -405,11 +407,10 @@ def run_unit(config_data: Mapping[str, Any], variant_name: str, experiments: Seq
     """
     import torch
 
-    from sim_node.process import DeepDrawingProcess
-
     from morl_control.learning.evaluation import oracle_reference
     from morl_control.learning.nfq import BatchedMorlNfq, StateNormalizer
     from morl_interfaces.scalarization import harmonic_mean
+    from sim_node.process import DeepDrawingProcess
 
     config = StudyConfig.from_dict(config_data)
     variant = config.variant(variant_name)
@@ -492,7 +493,8 @@ def run_unit(config_data: Mapping[str, Any], variant_name: str, experiments: Seq
             "experiment": np.full(total, i, dtype=np.int32), "variant": np.array([variant.name] * total),
             "task_position": np.repeat(np.arange(n_tasks, dtype=np.int8), n_ep),
             "w_infeed": weights_per_episode[j, :, 0], "w_thickness": weights_per_episode[j, :, 1],
-            "episode": np.arange(total, dtype=np.int32), "task_episode": np.tile(np.arange(n_ep, dtype=np.int32), n_tasks),
+            "episode": np.arange(total, dtype=np.int32),
+            "task_episode": np.tile(np.arange(n_ep, dtype=np.int32), n_tasks),
             "reward_infeed": rec.reward[j, :, 0], "reward_thickness": rec.reward[j, :, 1], "h": h[j],
             "failed": rec.failed[j], "epsilon": rec.epsilon[j].astype(np.float32),
             "explored_stages": rec.explored[j].sum(1).astype(np.int8)}
@@ -732,7 +734,8 @@ def load_records_file(path: str | Path) -> dict[str, np.ndarray]:
     return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
 
 
-def load_records(run_dir: str | Path, variants: Iterable[str] | None = None, kind: str = "records") -> dict[str, np.ndarray]:
+def load_records(run_dir: str | Path, variants: Iterable[str] | None = None,
+                 kind: str = "records") -> dict[str, np.ndarray]:
     """All finished experiments' records (or ``kind="evaluations"``) as one dict of columns."""
     import pyarrow as pa
     import pyarrow.parquet as pq
