@@ -8,7 +8,7 @@ The pip-only equivalent (no ros2cli/launch on PyPI) is ``morl-run``.
 """
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution, PythonExpression
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
@@ -25,8 +25,12 @@ def generate_launch_description() -> LaunchDescription:
                               description="parameter file of the agent node"),
     ]
     namespace = LaunchConfiguration("namespace")
+    # The press takes commands only from its own cell's agent (publisher pairing by node name).
+    agent_name = PythonExpression(["'/' + '", namespace, "'.strip('/') + '/agent' if '", namespace,
+                                   "'.strip('/') else '/agent'"])
     press = Node(package=PACKAGE, executable="press", name="press", namespace=namespace,
-                 parameters=[LaunchConfiguration("press_params")], output="screen", emulate_tty=True)
+                 parameters=[LaunchConfiguration("press_params"), {"agent_node": agent_name}],
+                 output="screen", emulate_tty=True)
     # SIGINT on shutdown lets the agent finish its MCAP log and write the checkpoint.
     agent = Node(package=PACKAGE, executable="agent", name="agent", namespace=namespace,
                  parameters=[LaunchConfiguration("agent_params")], output="screen", emulate_tty=True,

@@ -238,13 +238,18 @@ def test_bad_commands_are_rejected_by_the_press(press, data):
         with_field(BHF_COMMAND, good, st.tuples(st.sampled_from(["episode", "stage"]),
                                                 st.integers(0, 10**6).filter(lambda v: v not in (2, 7)).map(float))),
     ))
-    press._waiting_for, press._accepted_action = (7, 2), None
-    rejected = press.rejected_commands
-    press._on_command(msg)
-    assert press._accepted_action is None and press.rejected_commands == rejected + 1
-    press._on_command(to_msg(BHF_COMMAND, good))  # the press still takes the right command
-    assert press._accepted_action == 2
-    press._waiting_for = None
+    protocol = press.protocol
+    protocol.process.reset(1)
+    for _ in range(2):
+        protocol.process.step(np.array([0]))
+    protocol.episode, protocol.stage, protocol.pending, protocol._accepted = 7, 2, True, None
+    rejected = protocol.rejected_commands
+    agent = b"agent-publisher-gid"
+    press._on_command(msg, agent)
+    assert protocol._accepted is None and protocol.rejected_commands == rejected + 1
+    press._on_command(to_msg(BHF_COMMAND, good), agent)  # the press still takes the right command
+    assert protocol.stage == 3 and protocol._row[3] == 60.0, "stage 2 ran with the good command's 60 kN"
+    protocol.pending = False
 
 
 # ------------------------------------------------------------------------------------- checkpoints

@@ -36,7 +36,7 @@ from morl_control.agent.settings import (
 from morl_control.agent.state_files import StateFileBusy
 from morl_interfaces.description import parse_press_description
 from morl_interfaces.ros_io import LATCHED_QOS as LATCHED_PROFILE
-from morl_interfaces.ros_io import from_msg, init_node_process, qos_for, to_msg
+from morl_interfaces.ros_io import discovery_summary, from_msg, init_node_process, qos_for, to_msg
 from morl_interfaces.ros_qos import QOS_OVERRIDE_PREFIX, incompatible_qos_events, overridable
 from morl_interfaces.topics import (
     ACTIVE_WEIGHTS,
@@ -94,7 +94,7 @@ class AgentNode(Node):
         self.create_timer(0.25, self.core.check_timeouts)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.core.publish_status()  # latched: a press that starts later continues after our episodes
-        self.get_logger().info(self.core.startup_summary())
+        self.get_logger().info(f"{self.core.startup_summary()}; {discovery_summary()}")
 
     # ------------------------------------------------------------------ wiring
     def _publish(self, spec: TopicSpec, values: Any) -> None:
