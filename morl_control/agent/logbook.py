@@ -63,7 +63,7 @@ class Logbook:
     """
 
     def __init__(self, path: Path | None, metadata: Mapping[str, Mapping[str, Any]], fsync: bool, rotate_every: int,
-                 logger: Any, on_part_change: Callable[[], None] = lambda: None,
+                 logger: Any, on_part_change: Callable[[], object] = lambda: None,
                  weights: Callable[[], tuple[float, float]] = lambda: (float("nan"), float("nan")),
                  namespace: str = "/"):
         self.metadata = dict(metadata)
