@@ -57,7 +57,15 @@ SLOW_TESTS = frozenset({
     "test/test_nfq.py::test_reconfiguration_keeps_data_and_baseline_empties_it",  # 16 s
     "test/test_nfq.py::test_both_update_modes_learn_the_optimal_policy",  # 15 s per mode
     "test/test_nfq.py::test_checkpoint_round_trip_continues_identically",  # 10 s
+    "test/test_nfq.py::test_retraining_in_small_prediction_and_fit_groups_changes_nothing",  # 22 s
+    "test/test_nfq.py::test_relabelled_targets_follow_new_weights",  # 14 s
+    "test/test_retrain_worker.py::test_worker_process_retrain_equals_thread_retrain_over_two_retrains",  # 30 s
+    "test/test_retrain_worker.py::test_checkpoint_round_trip_after_a_worker_retrain_continues_identically",  # 14 s
+    "test/test_retrain_worker.py::test_worker_crash_is_reported_and_the_worker_restarts",  # 11 s
+    "test/test_log_repair.py::test_a_log_cut_anywhere_repairs_into_a_file_standard_readers_open",  # 14 s
+    "test/test_log_repair.py::test_a_writer_killed_from_outside_at_a_random_moment_repairs",  # 13 s
     "test/test_study.py::test_sigterm_stops_the_worker_processes",  # 35 s
+    "test/test_validation_holes.py::test_sigterm_to_the_study_process_group_ends_quietly",  # 13 s
 })
 # Fixtures that cost more than ~10 s to set up: a whole tiny study (100 s), a colcon build (10 s).
 SLOW_FIXTURES = frozenset({"tiny_run", "workspace"})
