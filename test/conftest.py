@@ -38,8 +38,9 @@ os.environ["PYTHONUNBUFFERED"] = "1"
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "0")
 
 # Loaded here, before the test modules are imported: their @settings inherit from the profile active then.
-settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
-settings.register_profile("dev", deadline=None, print_blob=True)
+# Both from Hypothesis's own defaults (under CI it makes its "ci" profile the default parent).
+settings.register_profile("ci", settings.get_profile("default"), derandomize=True, deadline=None, print_blob=True)
+settings.register_profile("dev", settings.get_profile("default"), derandomize=False, deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if os.environ.get("CI") else "dev"))
 
 # ------------------------------------------------------------------------------------------------ markers
