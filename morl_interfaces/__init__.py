@@ -1,1 +1,2 @@
-"""What the press and the controller share: the process facts, the topics and their fields, the objective weights and their means."""
+"""What the press and the controller share: the process facts, the topics and their fields, the objective
+weights and their means."""

@@ -22,14 +22,18 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from morl_control.learning.checkpoint import CheckpointError, load_checkpoint, save_learner
 from morl_control.log import EpisodeLogWriter, read_log
-from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, WEIGHTS
 from morl_interfaces.ros_io import to_msg
+from morl_interfaces.topics import BHF_COMMAND, EPISODE_RESULT, OBSERVATION, WEIGHTS
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE_SETTINGS = settings(max_examples=60, deadline=None,
                             suppress_health_check=[HealthCheck.function_scoped_fixture])
 LEVELS = (20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 140.0)
 FINISHED_EPISODES = 3  # learned before the bad input; episode 3 is in progress at stage 2
+
+
+def off_grid(value: float) -> bool:
+    return min(abs(value - level) for level in LEVELS) > 1e-3
 
 
 def raw_msg(labels, data, data_offset=0) -> Float64MultiArray:
@@ -49,7 +53,8 @@ def press_episode(process, episode: int, stages: int = 6):
     for _ in range(stages - 1):
         obs, reward, _, info = process.step(np.array([3]))
         rows.append(obs[0])
-    observations = [to_msg(OBSERVATION, {"episode": episode, "stage": k, **dict(zip(OBSERVATION_FIELDS, row))})
+    observations = [to_msg(OBSERVATION, {"episode": episode, "stage": k,
+                                         **dict(zip(OBSERVATION_FIELDS, row, strict=True))})
                     for k, row in enumerate(rows)]
     result = None if stages < 6 else to_msg(EPISODE_RESULT, {
         "episode": episode, "reward_infeed": float(reward[0, 0]), "reward_thickness": float(reward[0, 1]),
@@ -102,7 +107,7 @@ def snapshot(node) -> dict:
 def assert_unchanged(before: dict, after: dict) -> None:
     for key in before:
         if key == "thetas":
-            assert all(torch.equal(a, b) for a, b in zip(before[key], after[key])), "models changed"
+            assert all(torch.equal(a, b) for a, b in zip(before[key], after[key], strict=False)), "models changed"
         elif isinstance(before[key], np.ndarray):
             np.testing.assert_array_equal(before[key], after[key], err_msg=key)
         else:
@@ -161,7 +166,7 @@ def test_bad_observations_are_rejected_and_change_nothing(agent, data):
                                                 st.floats(-1e6, -1) | st.floats(0.01, 0.99))),
         with_field(OBSERVATION, good, st.tuples(st.just("stage"), st.integers(6, 10**9).map(float))),
         with_field(OBSERVATION, good, st.tuples(st.just("bhf_applied_kN"),  # off the BHF grid
-                                                st.floats(0, 140).filter(lambda v: min(abs(v - x) for x in LEVELS) > 1e-3))),
+                                                st.floats(0, 140).filter(off_grid))),
         # stale: an episode already learned from
         with_field(OBSERVATION, good, st.tuples(st.just("episode"), st.integers(0, episode - 1).map(float))),
         # a new episode while episode 3 is mid-way (out of order across episodes)
@@ -234,7 +239,7 @@ def test_bad_commands_are_rejected_by_the_press(press, data):
         malformed(BHF_COMMAND),
         with_field(BHF_COMMAND, good, st.tuples(st.sampled_from(BHF_COMMAND.fields), NON_FINITE | HUGE)),
         with_field(BHF_COMMAND, good, st.tuples(st.just("bhf_kN"),
-                                                st.floats(-1e6, 1e6).filter(lambda v: min(abs(v - x) for x in LEVELS) > 1e-3))),
+                                                st.floats(-1e6, 1e6).filter(off_grid))),
         with_field(BHF_COMMAND, good, st.tuples(st.sampled_from(["episode", "stage"]),
                                                 st.integers(0, 10**6).filter(lambda v: v not in (2, 7)).map(float))),
     ))
@@ -285,7 +290,7 @@ def test_tampered_checkpoints_are_refused_or_identical(checkpoint_bytes, tmp_pat
         assert str(tampered) in str(exc)
         return
     # A change torch's zip container ignores (padding, names) may load: then it must be identical.
-    for a, b in zip(learner.dataset(0), reference.dataset(0)):
+    for a, b in zip(learner.dataset(0), reference.dataset(0), strict=False):
         np.testing.assert_array_equal(a, b)
     assert extra == {"last_learned_episode": 3}
 
@@ -371,13 +376,15 @@ def test_malformed_yaml_configs_fail_with_a_named_error(tmp_path_factory, text, 
 def test_malformed_ros_parameter_file_stops_the_agent_with_a_message(tmp_path):
     params = tmp_path / "bad.yaml"
     params.write_text("/**:\n  ros__parameters:\n    retrain_every: [1, \n")
-    proc = subprocess.run([sys.executable, "-m", "morl_control.ros.agent_node", "--ros-args", "--params-file", str(params)],
+    agent = [sys.executable, "-m", "morl_control.ros.agent_node"]
+    proc = subprocess.run([*agent, "--ros-args", "--params-file", str(params)],
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert proc.returncode == 2, proc.stderr
     assert "Couldn't parse params file" in proc.stderr and "Traceback" not in proc.stderr
     for text, message in (('retrain_every: "abc"', "retrain_every"), ("retrain_evry: 3", "unknown agent parameters")):
         params.write_text(f"/**:\n  ros__parameters:\n    {text}\n")
-        proc = subprocess.run([sys.executable, "-m", "morl_control.ros.agent_node", "--ros-args", "--params-file", str(params),
+        agent = [sys.executable, "-m", "morl_control.ros.agent_node"]
+        proc = subprocess.run([*agent, "--ros-args", "--params-file", str(params),
                                "-p", "log_path:=''", "-p", "checkpoint_path:=''"],
                               capture_output=True, text=True, timeout=60, cwd=tmp_path)
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

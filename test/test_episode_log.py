@@ -72,7 +72,7 @@ def test_round_trip_rebuilds_every_episode_with_weights_and_events(tmp_path):
     log = read_log(path)
     assert log.recovery.finished and not log.recovery.damaged
     assert [e.episode for e in log.episodes] == list(range(12))
-    for got, want in zip(log.episodes, records):
+    for got, want in zip(log.episodes, records, strict=False):
         assert_same_episode(got, want)
     assert [(c.effective_episode, c.weights) for c in log.weights_changes] == [(0, (9.0, 1.0)), (6, (1.0, 9.0))]
     assert [r.retrain_index for r in log.retrain_events] == [1]
@@ -108,7 +108,7 @@ def test_schema_text_is_the_installed_std_msgs_definition():
     if not (share / "Float64MultiArray.msg").exists():
         pytest.skip("std_msgs .msg files not installed")
     sections = FLOAT64_MULTI_ARRAY_DEFINITION.split("=" * 80 + "\n")
-    for text, name in zip(sections, ("Float64MultiArray", "MultiArrayLayout", "MultiArrayDimension")):
+    for text, name in zip(sections, ("Float64MultiArray", "MultiArrayLayout", "MultiArrayDimension"), strict=False):
         body = text.split("\n", 1)[1] if text.startswith("MSG: ") else text
         assert body.strip() == (share / f"{name}.msg").read_text().strip()
 
@@ -135,7 +135,7 @@ def test_rosbags_decodes_the_file_and_its_messages(tmp_path):
         qos = topics["/morl/weights"].ext.offered_qos_profiles[0]
         assert qos.durability.name == "TRANSIENT_LOCAL" and qos.depth == 1
         results = []
-        for conn, stamp, raw in reader.messages(connections=[topics["/press/episode_result"]]):
+        for conn, _stamp, raw in reader.messages(connections=[topics["/press/episode_result"]]):
             msg = reader.deserialize(raw, conn.msgtype)
             results.append(m.EPISODE_RESULT.decode([d.label for d in msg.layout.dim], msg.data))
         counts = {c.topic: c.msgcount for c in reader.connections}

@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 from std_msgs.msg import Float64MultiArray
+from test_ros_system import Watcher, agent_command, press_command
 
 from morl_control.learning.checkpoint import load_checkpoint
 from morl_control.log import read_log
-from morl_interfaces.topics import OBSERVATION
 from morl_interfaces.ros_io import from_msg, qos_for
-from test_ros_system import Watcher, agent_command, press_command
+from morl_interfaces.topics import OBSERVATION
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ("lbfgs.max_iter:=10", "weights_discovery_s:=0.3")
@@ -152,7 +152,8 @@ def test_sigint_and_sigterm_at_any_moment_finish_the_log_and_the_checkpoint(ros_
             assert agent.wait_for_output("agent ready", 30), agent.output()
         else:
             start = watcher.episode_count()
-            assert ros_node.spin_until(lambda: watcher.episode_count() >= start + 6, 60), agent.output()[-2000:]
+            assert ros_node.spin_until(lambda start=start: watcher.episode_count() >= start + 6, 60), \
+                agent.output()[-2000:]
             if moment == "retraining":
                 assert ros_node.spin_until(lambda: watcher.status[-1]["retrain_count"] >= 1, 30)
                 ros_node.spin_until(lambda: watcher.episode_count() % 4 == 0, 10)  # a retrain just started

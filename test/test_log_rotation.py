@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_episode_log import assert_same_episode, make_episode
 
-from morl_control.log.analysis import EpisodeTable, summaries_to_dict, task_summaries
 from morl_control.log import (
     PART_METADATA,
     EpisodeLogWriter,
@@ -21,8 +21,8 @@ from morl_control.log import (
     read_log,
     read_run,
 )
+from morl_control.log.analysis import EpisodeTable, summaries_to_dict, task_summaries
 from morl_control.log.replay import main as replay_main
-from test_episode_log import assert_same_episode, make_episode
 
 WEIGHTS = [(9.0, 1.0)] * 25 + [(1.0, 9.0)] * 25 + [(5.0, 5.0)] * 20  # 70 episodes, 3 tasks
 
@@ -68,7 +68,7 @@ def test_merged_parts_equal_the_one_file_run(tmp_path):
     merged = merge_logs([read_log(p) for p in paths])
 
     assert [r.episode for r in merged.episodes] == list(range(70))
-    for got, want in zip(merged.episodes, episodes):
+    for got, want in zip(merged.episodes, episodes, strict=False):
         assert_same_episode(got, want)
     # The weights re-logged at the top of each part are not new tasks: same changes as one file.
     assert [(c.effective_episode, c.weights) for c in merged.weights_changes] == \
@@ -194,9 +194,10 @@ def test_agent_rotates_its_log_over_dds_and_every_episode_is_in_one_part(ros_nod
 
 
 def test_restart_after_a_kill_mid_part_recovers_the_open_parts_episodes(ros_node, spawn, tmp_path):
-    from morl_control.learning.checkpoint import load_checkpoint
     from test_faults import assert_memory_matches_logs
     from test_ros_system import Watcher, agent_command, press_command
+
+    from morl_control.learning.checkpoint import load_checkpoint
 
     watcher = Watcher(ros_node)
     # Rotation every 20, kill at >= 30: the open part (episodes 20-39) leaves a margin of 10 episodes

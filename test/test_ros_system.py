@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from std_msgs.msg import Float64MultiArray
 
-from conftest import python_module_command, wait_for_publishers, wait_for_subscribers
 from morl_control.log import read_log
-from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
 from morl_interfaces.ros_io import from_msg, qos_for, to_msg
+from morl_interfaces.topics import ACTIVE_WEIGHTS, EPISODE_RESULT, STATUS, WEIGHTS
+
+from conftest import python_module_command, wait_for_subscribers
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -175,9 +176,10 @@ def test_press_on_the_fe_backend_serves_real_fe_episodes_and_fails_unsolved_ones
     reward; a schedule whose solve fails (a stand-in ccx that errors) is a failed episode."""
     import yaml
 
-    from conftest import seed_fem_cache
     from morl_interfaces.topics import BHF_COMMAND, OBSERVATION
     from sim_node import fem
+
+    from conftest import seed_fem_cache
 
     _, row = seed_fem_cache(tmp_path / "cache", "const3_mu0.028")
     failing_ccx = tmp_path / "ccx_fails"
@@ -207,7 +209,8 @@ def test_press_on_the_fe_backend_serves_real_fe_episodes_and_fails_unsolved_ones
         for obs in observations[answered:]:
             if obs["stage"] < 5:
                 bhf = fem.FemConfig().process.bhf_levels_kN[schedules[obs["episode"]][obs["stage"]]]
-                command_pub.publish(to_msg(BHF_COMMAND, {"episode": obs["episode"], "stage": obs["stage"], "bhf_kN": bhf}))
+                command = {"episode": obs["episode"], "stage": obs["stage"], "bhf_kN": bhf}
+                command_pub.publish(to_msg(BHF_COMMAND, command))
         answered = len(observations)
         return len(results) >= 2
 
