@@ -343,53 +343,69 @@ def kill9(folder: Path, domain: int, bus: Bus) -> dict[str, Any]:
     }
 
 
-def press_restart(folder: Path, domain: int, bus: Bus) -> dict[str, Any]:
-    a = agent("agent", folder, domain, folder / "run.mcap")
-    p1 = press("press1", folder, domain)
-    if not bus.spin_until(lambda: bus.count() >= 30, 120):
-        raise RuntimeError(f"no episodes; see {a.log_path}")
-    observations = bus.seen["press/observation"]
-    while True:  # freeze the press; kill it once it is inside an episode (past its first stage)
-        p1.send(signal.SIGSTOP)
-        bus.spin_for(0.3)  # what it sent arrives
-        if 1 <= observations[-1][1]["stage"] < 5:
-            break
-        p1.send(signal.SIGCONT)
+def kill_inside_an_episode(p: Proc, bus: Bus) -> tuple[int, int]:
+    """SIGKILL ``p`` once the agent has answered a stage past the first of an episode; (episode, stage)."""
+    observations, commands = bus.seen["press/observation"], bus.seen["press/bhf_command"]
+    while True:
+        p.send(signal.SIGSTOP)
+        bus.spin_for(0.3)  # what it sent arrives, and the agent's answer
+        last = observations[-1][1]
+        if 1 <= last["stage"] < 5 and any((v["episode"], v["stage"]) == (last["episode"], last["stage"])
+                                          for _, v in commands[-3:]):
+            p.kill()
+            return int(last["episode"]), int(last["stage"])
+        p.send(signal.SIGCONT)
         bus.spin_for(0.05 * random.random())
-    p1.kill()
-    last_id, killed_stage = int(observations[-1][1]["episode"]), int(observations[-1][1]["stage"])
-    bus.spin_for(0.5)
-    before = bus.count()
-    next_episode = bus.status().get("next_episode")
-    p2 = press("press2", folder, domain)  # default parameters
-    t0 = p2.started
-    bus.spin_until(lambda: bus.first_after("morl/status", t0, lambda v: v["episode_count"] > before) is not None, 90)
-    first_result = bus.first_after("press/episode_result", t0)
-    first_learned = bus.first_after("morl/status", t0, lambda v: v["episode_count"] > before)
-    first_obs = bus.first_after("press/observation", t0)
-    bus.spin_until(lambda: bus.count() >= before + 20, 60)
-    codes = stop_all(p2, a)
-    start = re.search(r"episodes from (\d+) \(([^)]*)\)", p2.output())
-    stats = stats_of(folder / "agent-stats.json")
-    rejected = [line for line in a.output().splitlines() if "rejected observation" in line]
+
+
+def press_restart(folder: Path, domain: int, bus: Bus, cycles: int = 4) -> dict[str, Any]:
+    """``cycles`` times: the press killed inside an episode, a new one started with default parameters."""
     from morl_control.log import read_log
 
+    a = agent("agent", folder, domain, folder / "run.mcap")
+    presses = [press("press0", folder, domain)]
+    if not bus.spin_until(lambda: bus.count() >= 30, 120):
+        raise RuntimeError(f"no episodes; see {a.log_path}")
+    trials = []
+    for cycle in range(1, cycles + 1):
+        killed_episode, killed_stage = kill_inside_an_episode(presses[-1], bus)
+        bus.spin_for(0.5)
+        before, next_episode = bus.count(), bus.status().get("next_episode")
+        rejected_before = a.output().count("rejected observation")
+        p = press(f"press{cycle}", folder, domain)  # default parameters
+        presses.append(p)
+        t0 = p.started
+        bus.spin_until(lambda: bus.first_after("morl/status", t0, lambda v: v["episode_count"] > before)  # noqa: B023
+                       is not None, 90)
+        first_obs = bus.first_after("press/observation", t0)
+        first_learned = bus.first_after("morl/status", t0, lambda v: v["episode_count"] > before)  # noqa: B023
+        bus.spin_until(lambda: bus.count() >= before + 10, 60)  # noqa: B023
+        output = a.output()
+        rejected = [line.split("]: ", 1)[-1] for line in output.splitlines() if "rejected observation" in line]
+        first_id = int(first_obs[1]["episode"]) if first_obs else None
+        trials.append({
+            "killed_in_episode": killed_episode, "killed_at_stage": killed_stage,
+            "agent_status_next_episode": next_episode, "new_press_first_episode": first_id,
+            "ids_collide": first_id is not None and first_id <= killed_episode,
+            "seconds_start_to_first_learned_episode": since(t0, first_learned[0] if first_learned else None),
+            "rejected_observations": output.count("rejected observation") - rejected_before,
+            "first_rejection": rejected[rejected_before][:160] if len(rejected) > rejected_before else None,
+        })
+    codes = stop_all(presses[-1], a)
+    stats = stats_of(folder / "agent-stats.json")
     log = read_log(folder / "run.mcap")
-    first_id = int(first_obs[1]["episode"]) if first_obs else None
+    collided = [t for t in trials if t["ids_collide"]]
+    seconds = [t["seconds_start_to_first_learned_episode"] for t in trials]
     return {
-        "press_stopped_by": "SIGKILL inside an episode", "killed_at_stage": killed_stage, "episodes_before": before,
-        "last_episode_id_of_killed_press": last_id, "agent_status_next_episode": next_episode,
-        "new_press_first_episode": first_id, "new_press_start_line": start.group(0) if start else None,
-        "ids_collide": first_id is not None and first_id <= last_id,
-        "seconds_start_to_first_completed_episode": since(t0, first_result[0] if first_result else None),
-        "first_completed_episode": int(first_result[1]["episode"]) if first_result else None,
-        "seconds_start_to_first_learned_episode": since(t0, first_learned[0] if first_learned else None),
-        "agent_rejected_messages": stats.get("rejected_messages"), "agent_rejected_observation_lines": len(rejected),
-        "agent_rejected_observation_first_line": rejected[0].split("]: ", 1)[-1][:200] if rejected else None,
-        "agent_discarded": stats.get("discarded_episodes"),
+        "press_stopped_by": "SIGKILL inside an episode (stage 1 to 4, after the agent answered it)",
+        "restarts": cycles, "restarts_with_id_collision": len(collided),
+        "seconds_start_to_first_learned_episode": {"min": min(seconds), "max": max(seconds)},
+        "seconds_with_collision": [t["seconds_start_to_first_learned_episode"] for t in collided],
+        "seconds_without_collision": [t["seconds_start_to_first_learned_episode"] for t in trials
+                                      if not t["ids_collide"]],
+        "agent_rejected_messages": stats.get("rejected_messages"), "agent_discarded": stats.get("discarded_episodes"),
         "discarded_reasons": {str(k): v[:160] for k, v in log.discarded.items()},
-        "episodes_learned_after_restart": bus.count() - before,
-        "exit_codes": codes, "tracebacks": tracebacks(a, p2),
+        "trials": trials, "exit_codes": codes, "tracebacks": tracebacks(a, presses[-1]),
     }
 
 
