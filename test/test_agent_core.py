@@ -315,3 +315,14 @@ def test_with_a_key_only_signed_fresh_weights_are_taken(tmp_path):
     assert h.core.on_weights(signed) is None
     assert h.core.on_weights(signed) is not None, "a replayed message is refused"
     assert list(h.core.pending_weights) == [3.0, 7.0] and h.core.rejected_messages == 3
+
+
+def test_a_begun_episode_moves_next_episode_and_a_reused_id_is_named_once(tmp_path):
+    h = Harness(tmp_path)
+    h.episode(0)
+    h.episode(1, stages=2, result=False)
+    assert h.sent_on(STATUS)[-1]["next_episode"] == 2, "a press restarted inside episode 1 continues at 2"
+    other = h.observation(1, 1, [21000.0, 1.5, 0.2, 40.0])  # a second press reusing id 1
+    for _ in range(4):
+        h.core.on_observation(other)
+    assert h.logger.count("error", "reuses episode id 1") == 1 and h.core.rejected_messages == 4

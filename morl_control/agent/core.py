@@ -89,6 +89,7 @@ class AgentCore:
         self.duplicate_messages = 0
         self.discarded_episodes = 0
         self.stale_stream_reported = False
+        self.conflicts_reported = RecentIds(100)
         self.retrain_count = 0
         self.last_retrain_end_s = 0.0
         self.last_retrain_duration_s = 0.0
@@ -210,7 +211,7 @@ class AgentCore:
         now = self.clock()
         if record.has_observation(stage):
             if not np.allclose(record.observations[stage], row, rtol=1e-12, atol=0.0):
-                self._reject("observation", f"episode {episode} stage {stage} differs from the one already received")
+                self._reject_conflicting(episode, stage)
                 return
             # The press re-sends a pending observation; answer with the decision already taken.
             self.duplicate_messages += 1
@@ -311,6 +312,7 @@ class AgentCore:
             self.logger.info(f"weights {self.weights.tolist()} in force from episode {episode}")
         if stage != 0 and episode not in self.discarded:
             self._mark_discarded(episode, f"joined at stage {stage}: the earlier stages were not seen")
+        self.publish_status()  # latched next_episode: a press restarted now continues after this episode
         return self.current
 
     def _finish_episode(self, record: EpisodeInProgress) -> None:
@@ -490,6 +492,18 @@ class AgentCore:
         self.rejected_messages += 1
         self.logger.warning(f"rejected {what}: {reason}")
         return reason
+
+    def _reject_conflicting(self, episode: int, stage: int) -> None:
+        """Another stream uses an id in progress (a second press, or one restarted with an explicit
+        ``first_episode``): said once per episode, with what to change."""
+        self.rejected_messages += 1
+        if episode in self.conflicts_reported:
+            return
+        self.conflicts_reported.add(episode)
+        self.logger.error(f"rejecting observations: episode {episode} stage {stage} differs from the one already "
+                          f"received, so a second or restarted press reuses episode id {episode}. Start the press "
+                          f"with its default first_episode (-1: it continues from this agent's morl/status); this "
+                          f"episode times out after {self.settings.episode_timeout_s:g} s")
 
     def _reject_stale(self, episode: int) -> None:
         """A press that sends ids already learned from restarted with an explicit ``first_episode``: say
