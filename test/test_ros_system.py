@@ -95,8 +95,8 @@ def test_late_agent_gets_latched_weights_and_invalid_input_is_rejected(ros_node,
     watcher = Watcher(ros_node)
     weights_pub = ros_node.create_publisher(Float64MultiArray, WEIGHTS.name, qos_for(WEIGHTS))
     weights_pub.publish(to_msg(WEIGHTS, {"w_infeed": 2.0, "w_thickness": 8.0}))  # before any agent exists
-    # A discovery window of 3 s: DDS discovery alone can exceed the default 1 s on a loaded machine.
-    agent = spawn("agent", agent_command(tmp_path, "w_infeed:=5.0", "w_thickness:=5.0", "weights_discovery_s:=3.0"))
+    # The discovery window ends once the latched sample is in; a long bound costs nothing when it arrives.
+    agent = spawn("agent", agent_command(tmp_path, "w_infeed:=5.0", "w_thickness:=5.0", "weights_discovery_s:=20.0"))
     press = spawn("press", press_command(0))
     assert ros_node.spin_until(lambda: len(watcher.active) >= 1, 60), agent.output()[-2000:]
     assert watcher.active[0]["w_infeed"] == 2.0 and watcher.active[0]["w_thickness"] == 8.0

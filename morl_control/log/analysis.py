@@ -12,9 +12,10 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -62,6 +63,7 @@ class EpisodeTable:
         self.task = np.asarray(self.task, dtype=int)
         self.failed = np.asarray(self.failed, dtype=bool)
         n = len(self.episode)
+        shapes: dict[str, tuple[tuple[Any, ...], tuple[Any, ...]]]
         shapes = {"reward": (self.reward.shape, (n, 2)), "weights": (self.weights.shape, (n, 2)),
                   "task": (self.task.shape, (n,)), "failed": (self.failed.shape, (n,))}
         if self.q_vectors is not None:
@@ -76,7 +78,7 @@ class EpisodeTable:
         return len(self.episode)
 
     @classmethod
-    def from_log(cls, contents: "LogContents") -> "EpisodeTable":
+    def from_log(cls, contents: LogContents) -> EpisodeTable:
         """Table of the complete episodes of a log. A task starts at every weights change that puts
         different weights in force (re-publishing the same weights does not start a task)."""
         episodes = contents.episodes
@@ -184,7 +186,7 @@ def format_summary_table(summaries: Sequence[TaskSummary]) -> str:
         row.append(f"{s.failures} ({100.0 * s.failures / s.episodes:.1f}%)")
         rows.append(row)
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
-    fmt = lambda r: "  ".join(c.rjust(w) for c, w in zip(r, widths))  # noqa: E731
+    fmt = lambda r: "  ".join(c.rjust(w) for c, w in zip(r, widths, strict=False))  # noqa: E731
     return "\n".join([fmt(head), "  ".join("-" * w for w in widths), *map(fmt, rows)])
 
 
@@ -245,7 +247,7 @@ def plot_reward_trajectories(table: EpisodeTable, path: str | Path, *, step: int
     gx, gy = np.meshgrid(grid, grid)
     norm = matplotlib.colors.Normalize(vmin=int(table.episode.min()), vmax=max(int(table.episode.max()), 1))
     scatter = None
-    for ax, task in zip(axes.flat, tasks):
+    for ax, task in zip(axes.flat, tasks, strict=False):
         rows_t = np.flatnonzero(table.task == task)
         w = table.task_weights(task)
         if np.isfinite(w).all():
@@ -273,6 +275,7 @@ def plot_reward_trajectories(table: EpisodeTable, path: str | Path, *, step: int
         ax.set_ylabel("reward thickness")
     fig.suptitle(title or f"{table.label} moving average reward (marker every {step} episodes, "
                  f"mean over {window})", fontsize=10)
+    assert scatter is not None, "no task was drawn"
     fig.colorbar(scatter, ax=axes.ravel().tolist(), label="episode", shrink=0.85)
     return _save(fig, path)
 
@@ -288,7 +291,7 @@ def plot_expectation_deviation(tables: Sequence[EpisodeTable], path: str | Path,
         raise AnalysisError("no episodes to plot")
     fig, axes = plt.subplots(len(tables), 1, figsize=(9, 3.4 * len(tables)), squeeze=False)
     colors = plt.get_cmap("tab10")
-    for ax, table in zip(axes[:, 0], tables):
+    for ax, table in zip(axes[:, 0], tables, strict=False):
         deviation = expectation_deviation(table)
         k = smooth or max(1, min(50, len(table) // 20))
         for t in range(deviation.shape[1]):
@@ -317,7 +320,7 @@ def plot_expectation_deviation(tables: Sequence[EpisodeTable], path: str | Path,
     return _save(fig, path)
 
 
-def _save(fig: "plt.Figure", path: str | Path) -> Path:
+def _save(fig: plt.Figure, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")

@@ -360,31 +360,32 @@ def rebuild(data: bytes, path: Path) -> Rebuilt:
             if v["stage"] > N_STAGES:
                 report.invalid_messages += 1
                 continue
-            store(part(v["episode"], stamp).observations, v["stage"], [v[f] for f in OBSERVATION_VALUE_FIELDS])
+            row = [v[f] for f in OBSERVATION_VALUE_FIELDS]
+            store(part(int(v["episode"]), stamp).observations, int(v["stage"]), row)
         elif spec is BHF_COMMAND:
             if v["stage"] >= N_STAGES:
                 report.invalid_messages += 1
                 continue
-            store(part(v["episode"], stamp).commands, v["stage"], v["bhf_kN"])
+            store(part(int(v["episode"]), stamp).commands, int(v["stage"]), v["bhf_kN"])
         elif spec is Q_ESTIMATE:
             if v["stage"] >= N_STAGES:
                 report.invalid_messages += 1
                 continue
-            store(part(v["episode"], stamp).q, v["stage"], v)
+            store(part(int(v["episode"]), stamp).q, int(v["stage"]), v)
         elif spec is EPISODE_RESULT:
-            p = part(v["episode"], stamp)
+            p = part(int(v["episode"]), stamp)
             if p.result is not None:
                 report.duplicate_messages += 1
             else:
                 p.result = v
         elif spec is ACTIVE_WEIGHTS:
-            change = WeightsChange(v["effective_episode"], (v["w_infeed"], v["w_thickness"]), stamp)
+            change = WeightsChange(int(v["effective_episode"]), (v["w_infeed"], v["w_thickness"]), stamp)
             weights_changes.append(change)
             change_offsets[id(change)] = offset
         elif spec is WEIGHTS:
             weights_requests.append((stamp, (v["w_infeed"], v["w_thickness"])))
         elif spec is RETRAIN_EVENT:
-            retrains.append(RetrainEvent(v["retrain_index"], v["episode_count"], v["sample_episodes"],
+            retrains.append(RetrainEvent(int(v["retrain_index"]), int(v["episode_count"]), int(v["sample_episodes"]),
                                          v["duration_s"], stamp))
         elif spec is STATUS:
             status.append(v)

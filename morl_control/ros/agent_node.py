@@ -115,13 +115,15 @@ class AgentNode(Node):
         self._subscribe(EPISODE_RESULT, self._on_result)
 
     def latched_weights_settled(self, elapsed_s: float, window_s: float) -> bool:
-        """Whether the weights discovery may end: after ``window_s``, unless a ``morl/weights`` publisher
-        is matched whose latched sample has not arrived yet (a loaded machine can take longer than the
-        window between matching and delivery); then up to 3 windows in all."""
+        """Whether the weights discovery may end: as soon as a latched sample is in hand; else after
+        ``window_s``, unless a ``morl/weights`` publisher is matched whose sample has not arrived yet (a
+        loaded machine can take longer than the window between matching and delivery): then up to 3
+        windows in all."""
+        if self.core.pending_weights is not None:
+            return True
         if elapsed_s < window_s:
             return False
-        waiting_for_sample = self.core.pending_weights is None and self.weights_sub.get_publisher_count() > 0
-        return not waiting_for_sample or elapsed_s >= 3 * window_s
+        return self.weights_sub.get_publisher_count() == 0 or elapsed_s >= 3 * window_s
 
     # ------------------------------------------------------------------ callbacks
     def _decoded(self, spec: TopicSpec, msg: Float64MultiArray, what: str) -> dict[str, float] | None:
