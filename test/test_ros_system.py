@@ -109,7 +109,9 @@ def test_late_agent_gets_latched_weights_and_invalid_input_is_rejected(ros_node,
     wait_for_subscribers(ros_node, command_pub)
     command_pub.publish(to_msg(BHF_COMMAND, {"episode": 10**6, "stage": 0, "bhf_kN": 40.0}))
     assert agent.wait_for_output("rejected weights", 20), agent.output()[-2000:]
-    assert press.wait_for_output("rejecting commands from", 20), press.output()[-2000:]
+    # Before the agent's first command pairs, the wrong id is rejected; after it, the unpaired publisher is.
+    assert ros_node.spin_until(lambda: "rejected command" in press.output()
+                               or "rejecting commands from" in press.output(), 20), press.output()[-2000:]
     seen = len(watcher.results)
     assert ros_node.spin_until(lambda: len(watcher.results) >= seen + 5, 30), "the nodes must keep running"
     assert agent.alive() and press.alive()
