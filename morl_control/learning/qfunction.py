@@ -122,8 +122,8 @@ class LbfgsSettings:
 
 
 # Learners are fitted in groups of at most this many samples (K_group * N): a group's 50-wide
-# activation buffers (~3 MB) then stay in the core's L2 cache (measured fastest on this machine, see
-# docs/learner.md), and memory stays bounded for large fits. Learners are independent and a learner's
+# activation buffers (~3 MB) then stay in the core's L2 cache (measured fastest on a 2-core x86_64 VM,
+# see docs/decisions/learner.md), and memory stays bounded for large fits. Learners are independent and a learner's
 # numbers do not depend on its group, so the grouping does not change results (tested bitwise).
 MAX_GROUP_SAMPLES = 16384
 # ... and of at most this many L-BFGS history floats (K_group * 2 * history_size * P, 8 MB): with
