@@ -26,5 +26,5 @@ variants:                     # name: learner settings that differ from `learner
   baseline: {variant: baseline, update: off_policy}      # single-objective NFQ (Dornheim 2018)
   relabelled: {variant: relabelled, update: off_policy}
   conditioned: {variant: weight_conditioned, update: off_policy}
-learner: {}                   # shared overrides of config/learner.yaml defaults (the paper's values)
+learner: {preset: paper}      # the paper's learner (config/learner_paper.yaml), plus shared overrides
 process: config/process.yaml  # simulator config (path relative to the repository, or a mapping)

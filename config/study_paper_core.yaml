@@ -26,5 +26,5 @@ variants:                     # name: learner settings that differ from `learner
   off_policy: {variant: morl, update: off_policy}
   on_policy: {variant: morl, update: on_policy}
   baseline: {variant: baseline, update: off_policy}      # single-objective NFQ (Dornheim 2018)
-learner: {}                   # shared overrides of config/learner.yaml defaults (the paper's values)
+learner: {preset: paper}      # the paper's learner (config/learner_paper.yaml), plus shared overrides
 process: config/process.yaml  # simulator config (path relative to the repository, or a mapping)

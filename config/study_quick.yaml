@@ -22,5 +22,5 @@ variants:
   baseline: {variant: baseline, update: off_policy}
   relabelled: {variant: relabelled, update: off_policy}
   conditioned: {variant: weight_conditioned, update: off_policy}
-learner: {}
+learner: {preset: paper}      # the paper's learner (config/learner_paper.yaml)
 process: config/process.yaml

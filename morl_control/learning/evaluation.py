@@ -25,6 +25,7 @@ class GreedyEvaluation:
     oracle_fraction: np.ndarray | None  # (K,) mean_h / clairvoyant oracle, when an oracle was given
     schedules: np.ndarray  # (K, n, 5) actions taken
     rewards: np.ndarray  # (K, n, 2)
+    friction: np.ndarray | None = None  # (n,) the friction of each episode (the same for every learner)
 
 
 def evaluate_greedy(learner: BatchedMorlNfq, n_episodes: int = 1000, process_config: Any = None, seed: int = 0,
@@ -58,7 +59,7 @@ def evaluate_greedy(learner: BatchedMorlNfq, n_episodes: int = 1000, process_con
     if oracle is not None:
         reference = oracle.clairvoyant if isinstance(oracle, OracleReference) else oracle
         fraction = mean_h / np.broadcast_to(np.asarray(reference, dtype=float), (k,))
-    return GreedyEvaluation(mean_h, sem_h, rewards.mean(1), failed.mean(1), fraction, schedules, rewards)
+    return GreedyEvaluation(mean_h, sem_h, rewards.mean(1), failed.mean(1), fraction, schedules, rewards, friction)
 
 
 def expectation_deviation(q_estimates: Any, rewards: Any, weights: Any, scalarize: str = "harmonic") -> np.ndarray:
@@ -87,8 +88,8 @@ def dataset_expectation_deviation(learner: BatchedMorlNfq, k: int = 0) -> np.nda
     n = len(actions)
     q = np.zeros((n, N_STAGES, learner.config.n_outputs))
     for t in range(N_STAGES):
-        rows = np.zeros((learner.n_learners, n, obs.shape[-1]))
-        rows[k] = obs[:, t]
+        rows = np.zeros((learner.n_learners, n, t + 1, obs.shape[-1]))  # histories: rows 0..t
+        rows[k] = obs[:, :t + 1]
         q[:, t] = np.take_along_axis(learner.q_values(t, rows)[k], actions[:, t, None, None], axis=1)[:, 0]
     return expectation_deviation(q, rewards, learner.weights[k], learner.config.scalarization)
 

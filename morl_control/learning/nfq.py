@@ -12,8 +12,10 @@ Variants (``LearnerConfig.variant``):
 - ``weight_conditioned``: scalar Q_t(s, a, w), trained on D relabelled over a grid of weights, so a
   new w is served zero-shot.
 
-Network input: the stage's observation row normalized by ``StateNormalizer`` (4 values), then the
-candidate BHF / 140 kN, then (weight-conditioned only) w / sum(w).
+Network input of stage t: the state, then the candidate BHF / 140 kN, then (weight-conditioned only)
+w / sum(w). The state (``LearnerConfig.state``) is the stage's observation row normalized by
+``StateNormalizer`` (``row``, 4 values: the paper's) or the episode's rows 0..t so far (``history``,
+4 (t + 1) values), from which friction can be inferred.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ from morl_interfaces.facts import N_OBSERVATION_VALUES as N_OBSERVATIONS
 ACTION_FEATURE_KN = np.asarray(DEFAULT_BHF_LEVELS_KN, dtype=float)
 BHF_SCALE_KN = float(max(DEFAULT_BHF_LEVELS_KN))
 VARIANTS = ("morl", "baseline", "relabelled", "weight_conditioned")
+STATES = ("row", "history")
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "learner.yaml"
 PREDICT_GROUP_ROWS = 1 << 16  # network input rows evaluated at once when predicting (memory bound)
 
@@ -62,6 +65,8 @@ class LearnerConfig:
     update: str = "off_policy"  # "off_policy" (Q-learning target) or "on_policy" (SARSA, a' sampled)
     off_policy_max: str = "componentwise"  # or "scalarized": a' = argmax_a f(Q_t+1(s', a), w)
     scalarization: str = "harmonic"
+    state: str = "row"  # "row": the stage's observation row; "history": the episode's rows so far
+    input_scaling: str = "range"  # "range": observation ranges only; "data": also standardized over D per fit
     hidden_layers: tuple[tuple[int, ...], ...] = ((5,), (10, 10), (50, 50), (50, 50), (50, 50))
     retrain_every: int = 50
     learning_rate: float = 0.7
@@ -71,6 +76,8 @@ class LearnerConfig:
     epsilon_index: str = "task"
     random_ties: bool = True
     reward_scale: float = 10.0
+    target_clip: bool = False  # clip fit targets to the reward range [0, reward_scale]
+    warm_start: bool = False  # start each fit from the installed networks instead of a fresh init
     weight_grid: tuple[tuple[float, float], ...] = tuple((10.0 - k, float(k)) for k in range(1, 10))
     torch_threads: int = 1
     lbfgs: LbfgsSettings = field(default_factory=LbfgsSettings)
@@ -78,6 +85,7 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         choices = {"variant": VARIANTS, "update": ("off_policy", "on_policy"),
                    "off_policy_max": ("componentwise", "scalarized"), "scalarization": ("harmonic", "arithmetic"),
+                   "state": STATES, "input_scaling": ("range", "data"),
                    "epsilon_index": ("task", "global")}
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
@@ -114,24 +122,38 @@ class LearnerConfig:
     def n_outputs(self) -> int:
         return N_OBJECTIVES if self.vector_q else 1
 
-    @property
-    def n_inputs(self) -> int:
-        return N_OBSERVATIONS + 1 + (N_OBJECTIVES if self.variant == "weight_conditioned" else 0)
+    def state_size(self, stage: int) -> int:
+        """Length of the network's state input at ``stage``."""
+        return N_OBSERVATIONS * (stage + 1 if self.state == "history" else 1)
+
+    def n_inputs(self, stage: int) -> int:
+        return self.state_size(stage) + 1 + (N_OBJECTIVES if self.variant == "weight_conditioned" else 0)
 
     @property
     def keeps_data_across_tasks(self) -> bool:
         return self.variant != "baseline"
 
     def network_specs(self) -> list[NetworkSpec]:
-        return [NetworkSpec(self.n_inputs, tuple(h), self.n_outputs) for h in self.hidden_layers]
+        return [NetworkSpec(self.n_inputs(t), tuple(h), self.n_outputs) for t, h in enumerate(self.hidden_layers)]
+
+    @classmethod
+    @classmethod
+    def paper(cls) -> "LearnerConfig":
+        """The seed paper's settings (docs/decisions/learner.md): the preset the study reproduces it with."""
+        return cls(**PAPER_SETTINGS)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | None) -> "LearnerConfig":
-        """Config from a (possibly partial) mapping; absent keys keep their defaults.
+        """Config from a (possibly partial) mapping; absent keys keep their defaults, or those of the
+        preset named by the key ``preset`` (one of ``PRESETS``).
 
         Unknown keys or values of the wrong type raise ConfigError naming the key.
         """
         data = dict(data or {})
+        preset = data.pop("preset", None)
+        if preset is not None and preset not in PRESETS:
+            raise ConfigError(f"learner config 'preset' = {preset!r}; choose one of {list(PRESETS)}")
+        base = getattr(cls, PRESETS[preset])() if preset is not None else cls()
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -146,14 +168,13 @@ class LearnerConfig:
                     bad = sorted(set(value) - lbfgs_known)
                     if bad:
                         raise ConfigError(f"unknown learner config keys {['lbfgs.' + b for b in bad]}")
-                    defaults = LbfgsSettings()
-                    kwargs[key] = LbfgsSettings(**{k: type(getattr(defaults, k))(v) for k, v in value.items()})
+                    kwargs[key] = replace(base.lbfgs, **{k: type(getattr(base.lbfgs, k))(v) for k, v in value.items()})
                 elif key == "hidden_layers":
                     kwargs[key] = tuple(tuple(int(n) for n in layer) for layer in value)
                 elif key == "weight_grid":
                     kwargs[key] = tuple((float(a), float(b)) for a, b in value)
                 else:
-                    default = getattr(cls(), key)
+                    default = getattr(base, key)
                     if isinstance(default, bool):
                         if not isinstance(value, bool):
                             raise ConfigError(f"learner config {key!r} must be true or false, got {value!r}")
@@ -164,7 +185,7 @@ class LearnerConfig:
             raise
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"learner config {key!r} = {data[key]!r} is invalid: {exc}") from None
-        return cls(**kwargs)
+        return replace(base, **kwargs)
 
     @classmethod
     def from_yaml(cls, path: str | Path = DEFAULT_CONFIG_PATH) -> "LearnerConfig":
@@ -185,6 +206,17 @@ class LearnerConfig:
         out["hidden_layers"] = [list(h) for h in self.hidden_layers]
         out["weight_grid"] = [list(w) for w in self.weight_grid]
         return out
+
+
+# The seed paper's learner (docs/decisions/learner.md, L1-L8): every setting the defaults improve on.
+PAPER_SETTINGS: dict[str, Any] = dict(
+    variant="morl", update="off_policy", off_policy_max="componentwise", scalarization="harmonic", state="row",
+    input_scaling="range", hidden_layers=((5,), (10, 10), (50, 50), (50, 50), (50, 50)), retrain_every=50,
+    learning_rate=0.7, discount=1.0, epsilon0=0.1, epsilon_decay=1e-3, epsilon_index="task", random_ties=True,
+    reward_scale=10.0, target_clip=False, warm_start=False,
+    lbfgs=LbfgsSettings(max_iter=50, history_size=10, tolerance_grad=1e-6, tolerance_change=1e-9,
+                        max_line_search=10, armijo_c1=1e-4))
+PRESETS = {"paper": "paper"}  # preset name -> LearnerConfig class method
 
 
 @dataclass(frozen=True)
@@ -282,6 +314,67 @@ class StageModels:
 # the learner
 
 
+SPREAD_FLOOR = 1e-3  # smallest spread a state feature is divided by (constant features stay finite)
+
+
+def _state_moments(states: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per learner mean and standard deviation (floored) of states ``(K, N, d)`` over its valid samples."""
+    weight = mask[..., None].astype(np.float64)
+    count = np.maximum(weight.sum(1), 1.0)
+    center = (states * weight).sum(1) / count
+    spread = np.sqrt((np.square(states - center[:, None]) * weight).sum(1) / count)
+    return center, np.maximum(spread, SPREAD_FLOOR)
+
+
+def _rescale_state_inputs(spec: NetworkSpec, theta: torch.Tensor, center: np.ndarray, spread: np.ndarray,
+                          to_raw: bool) -> torch.Tensor:
+    """First-layer parameters for standardized state inputs ``(x - center) / spread`` -> raw inputs x
+    (``to_raw``), or back. Only the first ``d = center.shape[1]`` inputs (the state) are rescaled."""
+    fan_in, fan_out = spec.layer_sizes[0]
+    d = center.shape[1]
+    out = theta.double().clone()
+    weight = out[:, :fan_in * fan_out].view(-1, fan_in, fan_out)
+    bias = out[:, fan_in * fan_out:fan_in * fan_out + fan_out]
+    c, sd = torch.as_tensor(center, dtype=torch.float64), torch.as_tensor(spread, dtype=torch.float64)
+    if to_raw:  # W' = W / sd, b' = b - (c / sd) W
+        bias -= torch.einsum("kd,kdo->ko", c / sd, weight[:, :d])
+        weight[:, :d] /= sd[:, :, None]
+    else:  # W = W' sd, b = b' + c W'
+        bias += torch.einsum("kd,kdo->ko", c, weight[:, :d])
+        weight[:, :d] *= sd[:, :, None]
+    return out.to(theta.dtype)
+
+
+class _EpisodeRows:
+    """Raw observation rows of episodes in progress, stage by stage (the history state's memory)."""
+
+    def __init__(self) -> None:
+        self.rows: np.ndarray | None = None  # (..., 6, 4)
+        self.next_stage = 0
+
+    def add(self, stage: int, rows: np.ndarray, strict: bool) -> np.ndarray:
+        """Store ``rows (..., 4)`` as stage ``stage``; returns rows 0..stage ``(..., stage + 1, 4)``.
+
+        Stage 0 starts new episodes. strict: any other stage must follow the previous one for episodes
+        of the same shape (EpisodeError otherwise); lenient: a missing stage takes the newest row known
+        before it, and rows of another shape start new episodes.
+        """
+        shape = rows.shape[:-1]
+        continues = self.rows is not None and self.rows.shape[:-2] == shape
+        if strict and stage > 0 and not (continues and stage <= self.next_stage):
+            raise EpisodeError(f"history state: stage {stage} rows of shape {rows.shape} continue no episodes "
+                               f"(give stages 0..{stage - 1} of them first, or histories (..., {stage + 1}, 4))")
+        if stage == 0 or not continues:
+            self.rows = np.zeros((*shape, N_STAGES + 1, N_OBSERVATIONS))
+            self.next_stage = 0
+        assert self.rows is not None
+        for missing in range(self.next_stage, stage):
+            self.rows[..., missing, :] = self.rows[..., missing - 1, :] if missing > 0 else rows
+        self.rows[..., stage, :] = rows
+        self.next_stage = stage + 1
+        return self.rows[..., :stage + 1, :].copy()
+
+
 def _as_seeds(seed: int | Sequence[int] | None, n_learners: int) -> list[int]:
     if seed is None:
         return [int(s) for s in np.random.SeedSequence().generate_state(n_learners)]
@@ -346,6 +439,8 @@ class BatchedMorlNfq:
         self._actions = np.zeros((k, 0, N_STAGES), dtype=np.int64)
         self._rewards = np.zeros((k, 0, N_OBJECTIVES))
         self.models = self._untrained_models()
+        self._acting_rows = _EpisodeRows()  # history state: rows of the episodes in progress (act)
+        self._query_rows = _EpisodeRows()  # ... and of those a caller of q_values walks through
         self._lock = threading.RLock()
 
     # -- weights and data -----------------------------------------------------------------------
@@ -473,7 +568,7 @@ class BatchedMorlNfq:
     # -- acting ---------------------------------------------------------------------------------
 
     def _inputs(self, states: np.ndarray, actions: np.ndarray, weights: np.ndarray | None) -> torch.Tensor:
-        """Network inputs (..., n_inputs) from normalized states (..., 4), actions (...), weights (..., 2)."""
+        """Network inputs (..., n_inputs) from normalized states (..., state size), actions (...), weights (..., 2)."""
         parts = [states, (ACTION_FEATURE_KN[actions] / BHF_SCALE_KN)[..., None]]
         if self.config.variant == "weight_conditioned":
             parts.append(weights / weights.sum(-1, keepdims=True))
@@ -499,7 +594,7 @@ class BatchedMorlNfq:
 
     def _q_all_actions(self, models: StageModels, stage: int, states: np.ndarray,
                        weights: np.ndarray | None) -> np.ndarray:
-        """Q_t for every action: states (K, M, 4) normalized -> (K, M, 7, n_outputs).
+        """Q_t for every action: normalized states (K, M, state size) -> (K, M, 7, n_outputs).
 
         Inputs are built and evaluated per group of learners (the 7-fold inputs of a retraining's
         next states would otherwise take gigabytes at K = 100).
@@ -510,7 +605,7 @@ class BatchedMorlNfq:
         for start in range(0, k, group):
             part = slice(start, min(start + group, k))
             kk = part.stop - part.start
-            s = np.broadcast_to(states[part, :, None, :], (kk, m, N_ACTIONS, N_OBSERVATIONS))
+            s = np.broadcast_to(states[part, :, None, :], (kk, m, N_ACTIONS, states.shape[-1]))
             a = np.broadcast_to(np.arange(N_ACTIONS), (kk, m, N_ACTIONS))
             w = None if weights is None else np.broadcast_to(weights[part, :, None, :],
                                                              (kk, m, N_ACTIONS, N_OBJECTIVES))
@@ -525,25 +620,51 @@ class BatchedMorlNfq:
         return q[..., 0]
 
     def _check_stage_observations(self, stage: Any, observations: Any, ndim: int) -> np.ndarray:
+        """Raw rows ``(K, 4)`` (ndim 2) or ``(K, M, 4)`` (ndim 3); with ndim 3 also episode histories
+        ``(K, M, stage + 1, 4)`` (rows 0..stage of each episode)."""
         if isinstance(stage, bool) or not isinstance(stage, (int, np.integer)) or not 0 <= stage < N_STAGES:
             raise EpisodeError(f"stage must be an integer in 0..{N_STAGES - 1}, got {stage!r}")
         try:
             obs = np.asarray(observations, dtype=np.float64)
         except (TypeError, ValueError) as exc:
             raise EpisodeError(f"observation is not numeric: {exc}") from None
-        if obs.ndim != ndim or obs.shape[0] != self.n_learners or obs.shape[-1] != N_OBSERVATIONS:
-            expected = "(K, 4)" if ndim == 2 else "(K, M, 4)"
+        history = ndim == 3 and obs.ndim == 4 and obs.shape[2] == stage + 1
+        if (obs.ndim != ndim and not history) or obs.shape[0] != self.n_learners or obs.shape[-1] != N_OBSERVATIONS:
+            expected = "(K, 4)" if ndim == 2 else f"(K, M, 4) or (K, M, {stage + 1}, 4)"
             raise EpisodeError(f"observations must have shape {expected} with K = {self.n_learners}, got {obs.shape}")
         if not np.all(np.isfinite(obs)):
             raise EpisodeError(f"observation contains NaN or infinite values: {obs.tolist()}")
         return obs
 
+    def _stage_states(self, rows: np.ndarray, stage: int) -> np.ndarray:
+        """State input at ``stage`` from normalized rows ``(..., R, 4)``, R > stage: row ``stage`` or rows 0..stage."""
+        if self.config.state == "history":
+            part = rows[..., :stage + 1, :]
+            return part.reshape(*part.shape[:-2], -1)
+        return rows[..., stage, :]
+
+    def _query_states(self, stage: int, obs: np.ndarray, episodes: "_EpisodeRows", strict: bool) -> np.ndarray:
+        """Normalized state inputs for the current rows ``(..., 4)`` or histories ``(..., stage + 1, 4)``.
+
+        The history state remembers the rows of the episodes in progress (``episodes``), so callers
+        may pass only the current row, stage by stage from stage 0.
+        """
+        if self.config.state == "row":
+            return self.normalizer(obs if obs.ndim == 2 or obs.ndim == 3 else obs[..., stage, :])
+        rows = obs if obs.ndim == 4 else episodes.add(stage, obs, strict)
+        return self._stage_states(self.normalizer(rows), stage)
+
     def act(self, stage: int, observations: Any) -> BatchDecision:
-        """Explorative (epsilon-greedy) decisions of all learners at ``stage`` for raw rows (K, 4)."""
+        """Explorative (epsilon-greedy) decisions of all learners at ``stage`` for raw rows (K, 4).
+
+        With the history state the learner keeps the rows of the episode in progress: stage 0 starts
+        an episode; a stage never shown has the newest row shown before it (or this one) in its place.
+        """
         obs = self._check_stage_observations(stage, observations, 2)
+        states = self._query_states(stage, obs, self._acting_rows, strict=False)
         models, weights = self.models, self.weights.copy()
         with _ThreadLimit(self.config.torch_threads):
-            q = self._q_all_actions(models, stage, self.normalizer(obs)[:, None, :], weights[:, None, :])[:, 0]
+            q = self._q_all_actions(models, stage, states[:, None, :], weights[:, None, :])[:, 0]
         scores = self._scores(q, weights[:, None, :])
         eps = self.epsilon()
         actions = np.empty(self.n_learners, dtype=np.int64)
@@ -555,14 +676,20 @@ class BatchedMorlNfq:
         return BatchDecision(actions, q[rows, actions], scores[rows, actions], eps, explored, q)
 
     def q_values(self, stage: int, observations: Any) -> np.ndarray:
-        """Q_t for every action: raw rows (K, M, 4) -> (K, M, 7, n_outputs), current weights."""
+        """Q_t for every action: raw rows (K, M, 4) -> (K, M, 7, n_outputs), current weights.
+
+        Also takes histories (K, M, stage + 1, 4). With the history state, rows (K, M, 4) continue the
+        M episodes of the previous call (stage - 1; stage 0 starts new ones); EpisodeError otherwise.
+        """
         obs = self._check_stage_observations(stage, observations, 3)
+        states = self._query_states(stage, obs, self._query_rows, strict=True)
         weights = np.broadcast_to(self.weights[:, None, :], (*obs.shape[:2], N_OBJECTIVES))
         with _ThreadLimit(self.config.torch_threads):
-            return self._q_all_actions(self.models, stage, self.normalizer(obs), weights)
+            return self._q_all_actions(self.models, stage, states, weights)
 
     def greedy_actions(self, stage: int, observations: Any) -> np.ndarray:
-        """Goal-policy actions (no exploration, ties to the lowest BHF) for raw rows (K, M, 4) -> (K, M)."""
+        """Goal-policy actions (no exploration, ties to the lowest BHF) for raw rows (K, M, 4) -> (K, M);
+        histories as in ``q_values``."""
         q = self.q_values(stage, observations)
         return argmax_ties(self._scores(q, self.weights[:, None, None, :]))
 
@@ -641,25 +768,41 @@ class BatchedMorlNfq:
         trained = counts > 0
         new_models = None
         for t in range(N_STAGES - 1, -1, -1):
-            s_t = np.broadcast_to(states[:, :, None, t], (k, n, g, N_OBSERVATIONS))
+            s_now = self._stage_states(states, t)
+            s_t = np.broadcast_to(s_now[:, :, None], (k, n, g, s_now.shape[-1]))
             a_t = np.broadcast_to(act[:, :, None, t], (k, n, g))
             x = self._inputs(s_t, a_t, w_ng).reshape(k, n * g, -1)
             q_old = self._predict(old, t, x).reshape(k, n, g, -1)
+            if cfg.input_scaling == "data":
+                center, spread = _state_moments(s_now, mask_kn)
+                x_fit = self._inputs((s_t - center[:, None, None]) / spread[:, None, None], a_t, w_ng).reshape(k, n * g, -1)
+            else:
+                x_fit = x
             if t == N_STAGES - 1:
                 if cfg.vector_q:
                     target = np.broadcast_to(rew[:, :, None, :], (k, n, g, N_OBJECTIVES))
                 else:
                     target = self._scalarize(rew[:, :, None, :], target_w[:, None])[..., None]
             else:
-                next_states = np.repeat(states[:, :, t + 1], g, axis=1)  # (K, N*G, 4), sample-major
+                next_states = np.repeat(self._stage_states(states, t + 1), g, axis=1)  # (K, N*G, d), sample-major
                 q_next = self._q_all_actions(new_models, t + 1, next_states, w_ng.reshape(k, n * g, N_OBJECTIVES))
                 q_next = q_next.reshape(k, n, g, N_ACTIONS, -1)
                 target = cfg.discount * self._next_value(q_next, w_ng, eps)
             y = (1.0 - cfg.learning_rate) * q_old + cfg.learning_rate * target
+            if cfg.target_clip:
+                y = np.clip(y, 0.0, cfg.reward_scale)
             y_t = torch.as_tensor(y.reshape(k, n * g, -1) / cfg.reward_scale, dtype=DTYPE)
-            theta0 = init_parameters(self._specs[t], self.train_rngs)
-            result = fit_lbfgs_batched(self._specs[t], theta0, x, y_t, mask, cfg.lbfgs)
-            thetas[t] = torch.where(torch.as_tensor(trained)[:, None], result.theta, torch.zeros_like(result.theta))
+            theta0 = init_parameters(self._specs[t], self.train_rngs)  # drawn in any case: same random streams
+            if cfg.warm_start:
+                previous = old.thetas[t]
+                if cfg.input_scaling == "data":
+                    previous = _rescale_state_inputs(self._specs[t], previous, center, spread, to_raw=False)
+                theta0 = torch.where(torch.as_tensor(old.trained)[:, None], previous, theta0)
+            result = fit_lbfgs_batched(self._specs[t], theta0, x_fit, y_t, mask, cfg.lbfgs)
+            fitted = result.theta
+            if cfg.input_scaling == "data":
+                fitted = _rescale_state_inputs(self._specs[t], fitted, center, spread, to_raw=True)
+            thetas[t] = torch.where(torch.as_tensor(trained)[:, None], fitted, torch.zeros_like(fitted))
             fit_loss[t], fit_iter[t] = result.loss.double().numpy(), result.iterations.numpy()
             new_models = StageModels(tuple(th if th is not None else torch.zeros(k, s.n_params, dtype=DTYPE)
                                            for th, s in zip(thetas, self._specs)),

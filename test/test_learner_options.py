@@ -1,0 +1,213 @@
+"""Learner settings beyond the paper's: the history state, data input scaling, warm starts, target
+clipping, and the paper preset the study pins."""
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import morl_control.learning.nfq as nfq_module
+from morl_control.learning.nfq import BatchedMorlNfq, ConfigError, EpisodeError, LearnerConfig, MorlNfq
+from morl_control.learning.qfunction import LbfgsSettings, NetworkSpec, forward, init_parameters
+from morl_interfaces.scalarization import harmonic_mean
+
+from synthetic_mdp import NORMALIZER, MatchingMdp, run_learner
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = dict(hidden_layers=((5,), (10, 10), (20, 20), (20, 20), (20, 20)), lbfgs=LbfgsSettings(max_iter=60))
+PAPER_ROW = dict(state="row", input_scaling="range", warm_start=False, target_clip=False)
+
+
+class RecallMdp:
+    """A context c in {0, 1} shows only in the observation after stage 0; the optimal last action is
+    1 + 4c and every other action is free. Only a learner that remembers row 1 can act on c at stage 4."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+
+    def run(self, policy, n: int):
+        context = self.rng.integers(0, 2, size=n)
+        obs = np.zeros((n, 6, 4))
+        obs[:, 0, 3] = 10.0
+        actions = np.zeros((n, 5), dtype=np.int64)
+        for t in range(5):
+            actions[:, t] = policy(t, obs[:, t])
+            shown = 10.0 + 10.0 * context if t == 0 else np.full(n, 5.0)
+            obs[:, t + 1] = np.stack([shown, np.full(n, t + 1.0), np.zeros(n), (actions[:, t] + 1) * 20.0], axis=1)
+        miss = np.abs(actions[:, 4] - (1 + 4 * context)).astype(float)
+        rewards = np.stack([10.0 - 1.5 * miss, 10.0 - 1.0 * miss], axis=1).clip(0.0, None)
+        return obs, actions, rewards
+
+
+def greedy_h(learner, mdp, n=400):
+    _, _, rewards = mdp.run(lambda t, rows: learner.greedy_actions(t, rows[None])[0], n)
+    return float(harmonic_mean(rewards, np.array([5.0, 5.0])).mean())
+
+
+def fitted_offline(config, normalizer=NORMALIZER, episodes=150, seed=2):
+    """One learner fitted once on episodes of uniformly random schedules."""
+    learner = BatchedMorlNfq(config, 1, (5, 5), seed=seed, normalizer=normalizer)
+    rng = np.random.default_rng(0)
+    obs, act, rew = RecallMdp(0).run(lambda t, rows: rng.integers(0, 7, len(rows)), episodes)
+    for e in range(episodes):
+        learner.record_episodes(obs[e][None], act[e][None], rew[e][None])
+    learner.retrain()
+    return learner
+
+
+LONG_FIT = dict(SMALL, lbfgs=LbfgsSettings(max_iter=200))
+
+
+def test_history_state_acts_on_an_observation_the_current_row_no_longer_shows():
+    row = greedy_h(fitted_offline(LearnerConfig(state="row", **LONG_FIT)), RecallMdp(9))
+    history = greedy_h(fitted_offline(LearnerConfig(state="history", **LONG_FIT)), RecallMdp(9))
+    # the row learner can only guess c at stage 4 (half the episodes miss by 4 levels)
+    assert history >= 9.0 and row <= 8.0, (history, row)
+
+
+def test_history_inputs_grow_by_one_row_per_stage():
+    config = LearnerConfig(state="history", variant="weight_conditioned")
+    assert [s.n_inputs for s in config.network_specs()] == [4 + 1 + 2, 8 + 1 + 2, 12 + 1 + 2, 16 + 1 + 2, 20 + 1 + 2]
+    assert [s.n_inputs for s in LearnerConfig(**PAPER_ROW).network_specs()] == [5] * 5
+
+
+def trained_history_learner(n_learners=1):
+    learner = BatchedMorlNfq(LearnerConfig(state="history", retrain_every=30, epsilon0=0.5, **SMALL), n_learners,
+                             (5, 5), seed=1, normalizer=NORMALIZER)
+    mdp = RecallMdp(0)
+    for _ in range(30):
+        obs, act, rew = mdp.run(lambda t, rows: np.random.default_rng(t).integers(0, 7, len(rows)), n_learners)
+        learner.record_episodes(obs, act, rew)
+    learner.retrain()
+    return learner
+
+
+def test_history_state_remembers_the_episode_in_progress_and_stage_0_starts_a_new_one():
+    learner = trained_history_learner()
+    rows = [np.array([0.0, 0.0, 0.0, 10.0]), np.array([10.0, 1.0, 0.0, 40.0]), np.array([20.0, 1.0, 0.0, 40.0])]
+    later = np.array([5.0, 2.0, 0.0, 60.0])
+    tables = []
+    for shown in rows[1:]:
+        BatchedMorlNfq.act(learner, 0, rows[0][None])
+        BatchedMorlNfq.act(learner, 1, shown[None])
+        tables.append(BatchedMorlNfq.act(learner, 2, later[None]).q_tables[0])
+    assert not np.allclose(tables[0], tables[1])  # the same row at stage 2, different episodes so far
+    # a history given whole is what the learner remembered
+    history = np.stack([rows[0], rows[2], later])[None, None]
+    np.testing.assert_allclose(learner.q_values(2, history)[0, 0], tables[1])
+
+
+def test_history_queries_need_the_earlier_stages_or_whole_histories():
+    learner = trained_history_learner()
+    rows = np.ones((1, 3, 4))
+    with pytest.raises(EpisodeError, match="history state: stage 2"):
+        learner.q_values(2, rows)
+    learner.q_values(0, rows)
+    learner.q_values(1, rows)
+    stepped = learner.q_values(2, rows)
+    np.testing.assert_array_equal(stepped, learner.q_values(2, np.ones((1, 3, 3, 4))))
+    with pytest.raises(EpisodeError, match="history state: stage 3"):
+        learner.q_values(3, np.ones((1, 5, 4)))  # other episodes than the ones walked through
+
+
+def test_history_state_batch_equals_each_learner_alone():
+    batch = trained_history_learner(3)
+    for j in range(3):
+        alone = BatchedMorlNfq(batch.config, 1, (5, 5), seed=[batch.seeds[j]], normalizer=NORMALIZER)
+        o, a, r = batch.dataset(j)
+        for e in range(len(a)):
+            alone.record_episodes(o[e][None], a[e][None], r[e][None])
+        alone.retrain()
+        for t in range(5):
+            assert torch.equal(alone.models.thetas[t][0], batch.models.thetas[t][j])
+
+
+def test_data_scaling_folds_into_the_first_layer_exactly():
+    spec = NetworkSpec(9, (20, 20), 2)
+    theta = init_parameters(spec, [np.random.default_rng(i) for i in range(3)])
+    x = torch.rand(3, 50, 9, dtype=torch.float64)
+    mask = np.ones((3, 50), dtype=bool)
+    mask[1, 25:] = False
+    center, spread = nfq_module._state_moments(x[..., :8].numpy() * 0.01 + 0.3, mask)
+    raw_x = x.clone()
+    raw_x[..., :8] = x[..., :8] * 0.01 + 0.3
+    scaled = raw_x.clone()
+    scaled[..., :8] = (raw_x[..., :8] - torch.as_tensor(center)[:, None]) / torch.as_tensor(spread)[:, None]
+    assert abs(float(scaled[0, :, :8].mean())) < 1e-9 and float(scaled[0, :, :8].std()) == pytest.approx(1.0, 0.05)
+    raw_theta = nfq_module._rescale_state_inputs(spec, theta, center, spread, to_raw=True)
+    np.testing.assert_allclose(forward(spec, raw_theta.double(), raw_x), forward(spec, theta.double(), scaled),
+                               atol=2e-5)
+    back = nfq_module._rescale_state_inputs(spec, raw_theta, center, spread, to_raw=False)
+    np.testing.assert_allclose(back, theta, atol=2e-5)
+
+
+def test_data_scaling_learns_features_far_narrower_than_their_range():
+    narrow = nfq_module.StateNormalizer(low=(0.0, 0.0, 0.0, 0.0), high=(3000.0, 5.0, 20.0, 140.0))
+    values = {scaling: greedy_h(fitted_offline(LearnerConfig(state="history", input_scaling=scaling, **LONG_FIT),
+                                               narrow, seed=3), RecallMdp(9)) for scaling in ("range", "data")}
+    # c moves the first feature by 10 of 3000: 0.003 of its range
+    assert values["data"] >= 9.0 and values["range"] <= 7.0, values
+
+
+def test_warm_start_continues_from_the_installed_networks():
+    def after_two_fits(warm):
+        learner = MorlNfq(LearnerConfig(warm_start=warm, retrain_every=20, **SMALL), (5, 5), seed=0,
+                          normalizer=NORMALIZER)
+        run_learner(learner, MatchingMdp(0), 20)
+        first = [t.clone() for t in learner.models.thetas]
+        learner.config = replace(learner.config, lbfgs=LbfgsSettings(max_iter=1))  # one step from the start
+        learner.retrain()
+        return first, learner.models.thetas
+
+    cold_first, cold_second = after_two_fits(False)
+    warm_first, warm_second = after_two_fits(True)
+    assert all(torch.equal(a, b) for a, b in zip(cold_first, warm_first, strict=True))  # nothing to start from
+    warm_moved = max(float((a - b).abs().max()) for a, b in zip(warm_first, warm_second, strict=True))
+    cold_moved = max(float((a - b).abs().max()) for a, b in zip(cold_first, cold_second, strict=True))
+    assert warm_moved < 0.5 < cold_moved
+
+
+def test_target_clip_keeps_fit_targets_in_the_reward_range(monkeypatch):
+    targets = []
+    fit = nfq_module.fit_lbfgs_batched
+
+    def capture(spec, theta0, x, y, mask, settings):
+        targets.append(float(y.max()))
+        return fit(spec, theta0, x, y, mask, settings)
+
+    monkeypatch.setattr(nfq_module, "fit_lbfgs_batched", capture)
+    for clip in (False, True):
+        learner = MorlNfq(LearnerConfig(target_clip=clip, retrain_every=10, **SMALL), (5, 5), seed=0,
+                          normalizer=NORMALIZER)
+        run_learner(learner, MatchingMdp(0), 10)
+        models = learner.models
+        big = tuple(t + 0.5 for t in models.thetas)  # every output biased up: predictions beyond 10
+        learner.install_models(type(models)(big, models.trained, models.episodes_used, models.fit_loss,
+                                            models.fit_iterations))
+        targets.clear()
+        learner.retrain()
+        top = max(targets)
+        assert (top <= 1.0) if clip else (top > 1.0), (clip, top)  # targets are fitted divided by 10
+
+
+def test_paper_preset_is_the_papers_settings_and_files_and_study_configs_pin_it():
+    paper = LearnerConfig.paper()
+    assert (paper.state, paper.input_scaling, paper.warm_start, paper.target_clip) == ("row", "range", False, False)
+    assert (paper.learning_rate, paper.epsilon0, paper.epsilon_decay, paper.retrain_every) == (0.7, 0.1, 1e-3, 50)
+    assert paper.hidden_layers == ((5,), (10, 10), (50, 50), (50, 50), (50, 50)) and paper.lbfgs.max_iter == 50
+    assert paper.off_policy_max == "componentwise" and paper.update == "off_policy"
+    assert LearnerConfig.from_dict({"preset": "paper"}) == paper
+    assert LearnerConfig.from_yaml(REPO / "config" / "learner_paper.yaml") == paper
+    partial = LearnerConfig.from_dict({"preset": "paper", "update": "on_policy", "lbfgs": {"history_size": 5}})
+    assert partial.update == "on_policy" and partial.lbfgs.history_size == 5 and partial.lbfgs.max_iter == 50
+    assert partial.state == "row"
+    with pytest.raises(ConfigError, match="preset"):
+        LearnerConfig.from_dict({"preset": "newest"})
+    from morl_control.study.experiment import StudyConfig
+
+    for path in sorted((REPO / "config").glob("study_*.yaml")):
+        study = StudyConfig.from_yaml(path)
+        for variant in study.variants:
+            config = study.learner_config(variant)
+            assert config == LearnerConfig.from_dict({**LearnerConfig.paper().to_dict(), **variant.learner}), path
