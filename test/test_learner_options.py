@@ -123,10 +123,45 @@ def test_history_state_batch_equals_each_learner_alone():
             assert torch.equal(alone.models.thetas[t][0], batch.models.thetas[t][j])
 
 
+def test_ensemble_q_is_the_mean_of_independently_initialized_members():
+    config = LearnerConfig(state="history", input_scaling="data", ensemble=3, retrain_every=30, **SMALL)
+    learner = fitted_offline(config, episodes=30)
+    spec = learner._specs[4]
+    assert spec.members == 3 and learner.models.thetas[4].shape == (1, 3 * spec.member.n_params)
+    obs, _, _ = learner.dataset(0)
+    members = learner.models.thetas[4].view(3, spec.member.n_params)
+    assert not torch.equal(members[0], members[1])
+    history = obs[None, :4, :5]
+    q = learner.q_values(4, history)[0]  # (4 episodes, 7 actions, 2)
+    x = learner._inputs(learner._stage_states(learner.normalizer(history), 4)[:, :, None].repeat(7, 2),
+                        np.broadcast_to(np.arange(7), (1, 4, 7)), None).reshape(1, 28, -1)
+    each = forward(spec.member, members, x.expand(3, -1, -1)).double().numpy() * 10.0
+    np.testing.assert_allclose(q.reshape(28, 2), each.mean(0), rtol=1e-6, atol=1e-9)
+
+
+def test_ensemble_learners_in_a_batch_equal_each_learner_alone():
+    config = LearnerConfig(state="history", input_scaling="data", ensemble=2, warm_start=True, **SMALL)
+    batch = BatchedMorlNfq(config, 3, [[5, 5], [9, 1], [2, 8]], seed=[4, 5, 6], normalizer=NORMALIZER)
+    rng = np.random.default_rng(1)
+    obs, act, rew = RecallMdp(1).run(lambda t, rows: rng.integers(0, 7, len(rows)), 60)
+    for e in range(20):
+        batch.record_episodes(obs[3 * e:3 * e + 3], act[3 * e:3 * e + 3], rew[3 * e:3 * e + 3])
+    batch.retrain()
+    batch.retrain()  # the second fit starts from the first (warm start)
+    for j in range(3):
+        alone = BatchedMorlNfq(config, 1, batch.weights[j], seed=[batch.seeds[j]], normalizer=NORMALIZER)
+        o, a, r = batch.dataset(j)
+        for e in range(len(a)):
+            alone.record_episodes(o[e][None], a[e][None], r[e][None])
+        alone.retrain()
+        alone.retrain()
+        assert all(torch.equal(x[0], y[j]) for x, y in zip(alone.models.thetas, batch.models.thetas, strict=True))
+
+
 def test_data_scaling_folds_into_the_first_layer_exactly():
     spec = NetworkSpec(9, (20, 20), 2)
     theta = init_parameters(spec, [np.random.default_rng(i) for i in range(3)])
-    x = torch.rand(3, 50, 9, dtype=torch.float64)
+    x = torch.rand(3, 50, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     mask = np.ones((3, 50), dtype=bool)
     mask[1, 25:] = False
     center, spread = nfq_module._state_moments(x[..., :8].numpy() * 0.01 + 0.3, mask)
@@ -196,7 +231,7 @@ def test_paper_preset_is_the_papers_settings_and_files_and_study_configs_pin_it(
     assert (paper.state, paper.input_scaling, paper.warm_start, paper.target_clip) == ("row", "range", False, False)
     assert (paper.learning_rate, paper.epsilon0, paper.epsilon_decay, paper.retrain_every) == (0.7, 0.1, 1e-3, 50)
     assert paper.hidden_layers == ((5,), (10, 10), (50, 50), (50, 50), (50, 50)) and paper.lbfgs.max_iter == 50
-    assert paper.off_policy_max == "componentwise" and paper.update == "off_policy"
+    assert paper.off_policy_max == "componentwise" and paper.update == "off_policy" and paper.ensemble == 1
     assert LearnerConfig.from_dict({"preset": "paper"}) == paper
     assert LearnerConfig.from_yaml(REPO / "config" / "learner_paper.yaml") == paper
     partial = LearnerConfig.from_dict({"preset": "paper", "update": "on_policy", "lbfgs": {"history_size": 5}})

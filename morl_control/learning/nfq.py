@@ -29,7 +29,8 @@ import torch
 import yaml
 
 from morl_control.learning.policy import ExplorationSchedule, argmax_ties, epsilon_greedy
-from morl_control.learning.qfunction import DTYPE, LbfgsSettings, NetworkSpec, fit_lbfgs_batched, forward, init_parameters
+from morl_control.learning.qfunction import (DTYPE, EnsembleSpec, LbfgsSettings, NetworkSpec, fit_lbfgs_batched, forward,
+                                             init_parameters)
 from morl_interfaces.scalarization import WeightsError, scalarization, validate_weights
 
 from morl_interfaces.facts import DEFAULT_BHF_LEVELS_KN, N_ACTIONS, N_OBJECTIVES, N_STAGES
@@ -76,6 +77,7 @@ class LearnerConfig:
     epsilon_index: str = "task"
     random_ties: bool = True
     reward_scale: float = 10.0
+    ensemble: int = 1  # networks per stage, fitted from independent inits; Q is their mean
     target_clip: bool = False  # clip fit targets to the reward range [0, reward_scale]
     warm_start: bool = False  # start each fit from the installed networks instead of a fresh init
     weight_grid: tuple[tuple[float, float], ...] = tuple((10.0 - k, float(k)) for k in range(1, 10))
@@ -93,7 +95,7 @@ class LearnerConfig:
         if len(self.hidden_layers) != N_STAGES or any(len(h) == 0 or min(h) < 1 for h in self.hidden_layers):
             raise ConfigError(f"learner config 'hidden_layers' needs {N_STAGES} non-empty lists of positive sizes, "
                               f"got {self.hidden_layers}")
-        positive = {"retrain_every": self.retrain_every, "reward_scale": self.reward_scale,
+        positive = {"retrain_every": self.retrain_every, "reward_scale": self.reward_scale, "ensemble": self.ensemble,
                     "torch_threads": self.torch_threads, "lbfgs.max_iter": self.lbfgs.max_iter,
                     "lbfgs.history_size": self.lbfgs.history_size, "lbfgs.max_line_search": self.lbfgs.max_line_search}
         for key, value in positive.items():
@@ -213,7 +215,7 @@ PAPER_SETTINGS: dict[str, Any] = dict(
     variant="morl", update="off_policy", off_policy_max="componentwise", scalarization="harmonic", state="row",
     input_scaling="range", hidden_layers=((5,), (10, 10), (50, 50), (50, 50), (50, 50)), retrain_every=50,
     learning_rate=0.7, discount=1.0, epsilon0=0.1, epsilon_decay=1e-3, epsilon_index="task", random_ties=True,
-    reward_scale=10.0, target_clip=False, warm_start=False,
+    reward_scale=10.0, ensemble=1, target_clip=False, warm_start=False,
     lbfgs=LbfgsSettings(max_iter=50, history_size=10, tolerance_grad=1e-6, tolerance_change=1e-9,
                         max_line_search=10, armijo_c1=1e-4))
 PRESETS = {"paper": "paper"}  # preset name -> LearnerConfig class method
@@ -426,7 +428,7 @@ class BatchedMorlNfq:
         self.seeds = _as_seeds(seed, self.n_learners)
         self.act_rngs = [np.random.default_rng(np.random.SeedSequence([s, 0])) for s in self.seeds]
         self.train_rngs = [np.random.default_rng(np.random.SeedSequence([s, 1])) for s in self.seeds]
-        self._specs = self.config.network_specs()
+        self._specs = [EnsembleSpec(spec, self.config.ensemble) for spec in self.config.network_specs()]
         self._scalarize = scalarization(self.config.scalarization)
         self.weights = self._broadcast_weights(weights)
         k = self.n_learners
@@ -582,13 +584,18 @@ class BatchedMorlNfq:
         a learner's outputs do not depend on its group).
         """
         thetas, trained = models.thetas[stage][learners], models.trained[learners]
+        spec = self._specs[stage]
+        members = spec.members
         k, m = x.shape[:2]
-        group = max(1, PREDICT_GROUP_ROWS // max(m, 1))
-        out = np.empty((k, m, self._specs[stage].n_outputs))
+        group = max(1, PREDICT_GROUP_ROWS // max(m * members, 1))
+        out = np.empty((k, m, spec.n_outputs))
         with torch.no_grad():
             for start in range(0, k, group):
                 part = slice(start, start + group)
-                out[part] = forward(self._specs[stage], thetas[part], x[part]).double().numpy()
+                theta = thetas[part].reshape(-1, spec.member.n_params)  # (k' * members, P)
+                inputs = x[part] if members == 1 else x[part].repeat_interleave(members, 0)
+                q = forward(spec.member, theta, inputs).double()
+                out[part] = q.view(-1, members, m, spec.n_outputs).mean(1).numpy()
         out *= self.config.reward_scale
         return np.where(trained[:, None, None], out, 0.0)
 
@@ -792,18 +799,30 @@ class BatchedMorlNfq:
             if cfg.target_clip:
                 y = np.clip(y, 0.0, cfg.reward_scale)
             y_t = torch.as_tensor(y.reshape(k, n * g, -1) / cfg.reward_scale, dtype=DTYPE)
-            theta0 = init_parameters(self._specs[t], self.train_rngs)  # drawn in any case: same random streams
+            spec, members = self._specs[t].member, cfg.ensemble
+            # members of learner k are rows k * members .. k * members + members - 1
+            theta0 = torch.stack([init_parameters(spec, self.train_rngs) for _ in range(members)], 1)
+            theta0 = theta0.reshape(k * members, spec.n_params)  # drawn in any case: the same random streams
+            ensemble_rows = np.repeat(np.arange(k), members)
+            if cfg.input_scaling == "data":
+                center, spread = center[ensemble_rows], spread[ensemble_rows]
             if cfg.warm_start:
-                previous = old.thetas[t]
+                previous = old.thetas[t].reshape(k * members, spec.n_params)
                 if cfg.input_scaling == "data":
-                    previous = _rescale_state_inputs(self._specs[t], previous, center, spread, to_raw=False)
-                theta0 = torch.where(torch.as_tensor(old.trained)[:, None], previous, theta0)
-            result = fit_lbfgs_batched(self._specs[t], theta0, x_fit, y_t, mask, cfg.lbfgs)
+                    previous = _rescale_state_inputs(spec, previous, center, spread, to_raw=False)
+                theta0 = torch.where(torch.as_tensor(old.trained[ensemble_rows])[:, None], previous, theta0)
+            if members > 1:
+                x_fit, y_t, mask_fit = (v.repeat_interleave(members, 0) for v in (x_fit, y_t, mask))
+            else:
+                mask_fit = mask
+            result = fit_lbfgs_batched(spec, theta0, x_fit, y_t, mask_fit, cfg.lbfgs)
             fitted = result.theta
             if cfg.input_scaling == "data":
-                fitted = _rescale_state_inputs(self._specs[t], fitted, center, spread, to_raw=True)
+                fitted = _rescale_state_inputs(spec, fitted, center, spread, to_raw=True)
+            fitted = fitted.reshape(k, members * spec.n_params)
             thetas[t] = torch.where(torch.as_tensor(trained)[:, None], fitted, torch.zeros_like(fitted))
-            fit_loss[t], fit_iter[t] = result.loss.double().numpy(), result.iterations.numpy()
+            fit_loss[t] = result.loss.double().numpy().reshape(k, members).mean(1)
+            fit_iter[t] = result.iterations.numpy().reshape(k, members).max(1)
             new_models = StageModels(tuple(th if th is not None else torch.zeros(k, s.n_params, dtype=DTYPE)
                                            for th, s in zip(thetas, self._specs)),
                                      trained, counts.copy(), fit_loss, fit_iter)

@@ -55,6 +55,31 @@ class NetworkSpec:
         return sum(fi * fo + fo for fi, fo in self.layer_sizes)
 
 
+@dataclass(frozen=True)
+class EnsembleSpec:
+    """``members`` networks of one shape whose outputs are averaged; parameters ``(K, members * P)``,
+    member after member (member m of learner k is row ``k * members + m`` of the ``(K * members, P)`` view)."""
+
+    member: NetworkSpec
+    members: int = 1
+
+    def __post_init__(self) -> None:
+        if self.members < 1:
+            raise ValueError(f"an ensemble needs at least one member, got {self.members}")
+
+    @property
+    def n_params(self) -> int:
+        return self.members * self.member.n_params
+
+    @property
+    def n_inputs(self) -> int:
+        return self.member.n_inputs
+
+    @property
+    def n_outputs(self) -> int:
+        return self.member.n_outputs
+
+
 def init_parameters(spec: NetworkSpec, rngs: Sequence[np.random.Generator]) -> torch.Tensor:
     """Fresh parameters ``(K, P)``, one row per generator: Glorot-uniform weights, zero biases.
 
