@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from morl_control.learning.nfq import N_ACTIONS, N_STAGES, BatchedMorlNfq
+from morl_control.learning.nfq import N_STAGES, BatchedMorlNfq
 from morl_interfaces.scalarization import harmonic_mean, scalarization, validate_weights
 
 

@@ -20,21 +20,28 @@ w / sum(w). The state (``LearnerConfig.state``) is the stage's observation row n
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, cast
 
 import numpy as np
 import torch
 import yaml
 
 from morl_control.learning.policy import ExplorationSchedule, argmax_ties, epsilon_greedy
-from morl_control.learning.qfunction import (DTYPE, EnsembleSpec, LbfgsSettings, NetworkSpec, fit_lbfgs_batched, forward,
-                                             init_parameters)
-from morl_interfaces.scalarization import WeightsError, scalarization, validate_weights
-
+from morl_control.learning.qfunction import (
+    DTYPE,
+    EnsembleSpec,
+    LbfgsSettings,
+    NetworkSpec,
+    fit_lbfgs_batched,
+    forward,
+    init_parameters,
+)
 from morl_interfaces.facts import DEFAULT_BHF_LEVELS_KN, N_ACTIONS, N_OBJECTIVES, N_STAGES
 from morl_interfaces.facts import N_OBSERVATION_VALUES as N_OBSERVATIONS
+from morl_interfaces.scalarization import WeightsError, scalarization, validate_weights
 
 # The network's action input: the default level of each action index over the largest one. It encodes
 # the index only; a press with other levels maps the same indices onto its own forces.
@@ -106,7 +113,7 @@ class LearnerConfig:
         if not 0.0 <= self.discount <= 1.0:
             raise ConfigError(f"learner config 'discount' must lie in [0, 1], got {self.discount}")
         try:
-            self.exploration
+            _ = self.exploration  # its own checks raise
             validate_weights(np.asarray(self.weight_grid, dtype=float))
         except (ValueError, WeightsError) as exc:
             raise ConfigError(f"learner config: {exc}") from None
@@ -140,12 +147,12 @@ class LearnerConfig:
 
     @classmethod
     @classmethod
-    def paper(cls) -> "LearnerConfig":
+    def paper(cls) -> LearnerConfig:
         """The seed paper's settings (docs/decisions/learner.md): the preset the study reproduces it with."""
         return cls(**PAPER_SETTINGS)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any] | None) -> "LearnerConfig":
+    def from_dict(cls, data: Mapping[str, Any] | None) -> LearnerConfig:
         """Config from a (possibly partial) mapping; absent keys keep their defaults, or those of the
         preset named by the key ``preset`` (one of ``PRESETS``).
 
@@ -190,7 +197,7 @@ class LearnerConfig:
         return replace(base, **kwargs)
 
     @classmethod
-    def from_yaml(cls, path: str | Path = DEFAULT_CONFIG_PATH) -> "LearnerConfig":
+    def from_yaml(cls, path: str | Path = DEFAULT_CONFIG_PATH) -> LearnerConfig:
         """Config from a YAML file (a plain mapping, or one under a top-level ``learner:`` key)."""
         try:
             data = yaml.safe_load(Path(path).read_text())
@@ -238,7 +245,7 @@ class StateNormalizer:
         return (np.asarray(raw, dtype=np.float64) - low) / (high - low)
 
     @classmethod
-    def from_ranges(cls, ranges: Mapping[str, Any], fields: Sequence[str]) -> "StateNormalizer":
+    def from_ranges(cls, ranges: Mapping[str, Any], fields: Sequence[str]) -> StateNormalizer:
         """From ``observation_ranges``: per field a (low, high) pair or a width (low = 0).
 
         The applied BHF is scaled by its range if given, else by 140 kN (the largest level).
@@ -258,14 +265,14 @@ class StateNormalizer:
         return cls(tuple(low), tuple(high))
 
     @classmethod
-    def from_process_config(cls, process_config: Any = None) -> "StateNormalizer":
+    def from_process_config(cls, process_config: Any = None) -> StateNormalizer:
         """From the ``observation_ranges`` of a ``sim_node.process.ProcessConfig`` (its default if None)."""
         from sim_node import process  # the simulator is pure numpy; imported lazily
 
         config = process_config if process_config is not None else process.ProcessConfig()
         ranges = config.observation_ranges
         if not isinstance(ranges, Mapping):
-            ranges = asdict(ranges) if hasattr(ranges, "__dataclass_fields__") else dict(ranges)
+            ranges = asdict(ranges) if hasattr(ranges, "__dataclass_fields__") else dict(cast(Any, ranges))
         return cls.from_ranges(ranges, process.OBSERVATION_FIELDS)
 
 
@@ -382,10 +389,10 @@ def _as_seeds(seed: int | Sequence[int] | None, n_learners: int) -> list[int]:
         return [int(s) for s in np.random.SeedSequence().generate_state(n_learners)]
     if np.ndim(seed) == 0:
         if n_learners == 1:
-            return [int(seed)]
-        children = np.random.SeedSequence(int(seed)).spawn(n_learners)
+            return [int(cast(int, seed))]
+        children = np.random.SeedSequence(int(cast(int, seed))).spawn(n_learners)
         return [int(c.generate_state(1)[0]) for c in children]
-    seeds = [int(s) for s in seed]
+    seeds = [int(s) for s in cast(Sequence[int], seed)]
     if len(seeds) != n_learners:
         raise ValueError(f"{len(seeds)} seeds for {n_learners} learners")
     return seeds
@@ -564,7 +571,8 @@ class BatchedMorlNfq:
             out[:, :a.shape[1]] = a
             return out
 
-        self._observations, self._actions, self._rewards = map(grown, (self._observations, self._actions, self._rewards))
+        self._observations, self._actions, self._rewards = map(
+            grown, (self._observations, self._actions, self._rewards))
         self._capacity = capacity
 
     # -- acting ---------------------------------------------------------------------------------
@@ -573,6 +581,7 @@ class BatchedMorlNfq:
         """Network inputs (..., n_inputs) from normalized states (..., state size), actions (...), weights (..., 2)."""
         parts = [states, (ACTION_FEATURE_KN[actions] / BHF_SCALE_KN)[..., None]]
         if self.config.variant == "weight_conditioned":
+            assert weights is not None, "the weight-conditioned variant needs the weights"
             parts.append(weights / weights.sum(-1, keepdims=True))
         return torch.as_tensor(np.concatenate(parts, axis=-1), dtype=DTYPE)
 
@@ -650,7 +659,7 @@ class BatchedMorlNfq:
             return part.reshape(*part.shape[:-2], -1)
         return rows[..., stage, :]
 
-    def _query_states(self, stage: int, obs: np.ndarray, episodes: "_EpisodeRows", strict: bool) -> np.ndarray:
+    def _query_states(self, stage: int, obs: np.ndarray, episodes: _EpisodeRows, strict: bool) -> np.ndarray:
         """Normalized state inputs for the current rows ``(..., 4)`` or histories ``(..., stage + 1, 4)``.
 
         The history state remembers the rows of the episodes in progress (``episodes``), so callers
@@ -702,7 +711,7 @@ class BatchedMorlNfq:
 
     # -- retraining -----------------------------------------------------------------------------
 
-    def retrain_snapshot(self) -> "RetrainSnapshot":
+    def retrain_snapshot(self) -> RetrainSnapshot:
         """Everything a retraining reads, copied under the learner's lock; picklable, so another
         process can fit it (``fit_snapshot``) while this one keeps acting."""
         with self._lock:
@@ -712,7 +721,7 @@ class BatchedMorlNfq:
                 observations=self._observations[:, :n].copy(), actions=self._actions[:, :n].copy(),
                 rewards=self._rewards[:, :n].copy(), counts=self._count.copy(), old_models=self.models,
                 weights=self.weights.copy(), epsilon=self.epsilon(),
-                train_rng_states=[rng.bit_generator.state for rng in self.train_rngs])
+                train_rng_states=[dict(rng.bit_generator.state) for rng in self.train_rngs])
 
     def compute_retrain(self) -> StageModels:
         """Train fresh stage networks on a snapshot of D, backwards in time (Q_4 first).
@@ -728,7 +737,7 @@ class BatchedMorlNfq:
     def _set_train_rng_states(self, states: Sequence[Mapping[str, Any]]) -> None:
         if len(states) != self.n_learners:
             raise ValueError(f"expected {self.n_learners} train random-stream states, got {len(states)}")
-        for rng, state in zip(self.train_rngs, states):
+        for rng, state in zip(self.train_rngs, states, strict=False):
             rng.bit_generator.state = state
 
     def install_models(self, models: StageModels,
@@ -740,7 +749,7 @@ class BatchedMorlNfq:
         continue exactly as if it had fitted in this process. None: leave the streams as they are.
         """
         if len(models.thetas) != N_STAGES or any(t.shape != (self.n_learners, s.n_params)
-                                                 for t, s in zip(models.thetas, self._specs)):
+                                                 for t, s in zip(models.thetas, self._specs, strict=False)):
             raise ValueError("models do not match this learner's networks")
         with self._lock:
             if train_rng_states is not None:
@@ -773,7 +782,7 @@ class BatchedMorlNfq:
         fit_loss = np.zeros((N_STAGES, k))
         fit_iter = np.zeros((N_STAGES, k), dtype=np.int64)
         trained = counts > 0
-        new_models = None
+        new_models: StageModels | None = None
         for t in range(N_STAGES - 1, -1, -1):
             s_now = self._stage_states(states, t)
             s_t = np.broadcast_to(s_now[:, :, None], (k, n, g, s_now.shape[-1]))
@@ -782,7 +791,8 @@ class BatchedMorlNfq:
             q_old = self._predict(old, t, x).reshape(k, n, g, -1)
             if cfg.input_scaling == "data":
                 center, spread = _state_moments(s_now, mask_kn)
-                x_fit = self._inputs((s_t - center[:, None, None]) / spread[:, None, None], a_t, w_ng).reshape(k, n * g, -1)
+                scaled = (s_t - center[:, None, None]) / spread[:, None, None]
+                x_fit = self._inputs(scaled, a_t, w_ng).reshape(k, n * g, -1)
             else:
                 x_fit = x
             if t == N_STAGES - 1:
@@ -792,6 +802,7 @@ class BatchedMorlNfq:
                     target = self._scalarize(rew[:, :, None, :], target_w[:, None])[..., None]
             else:
                 next_states = np.repeat(self._stage_states(states, t + 1), g, axis=1)  # (K, N*G, d), sample-major
+                assert new_models is not None  # stage t + 1 is fitted before stage t
                 q_next = self._q_all_actions(new_models, t + 1, next_states, w_ng.reshape(k, n * g, N_OBJECTIVES))
                 q_next = q_next.reshape(k, n, g, N_ACTIONS, -1)
                 target = cfg.discount * self._next_value(q_next, w_ng, eps)
@@ -824,8 +835,9 @@ class BatchedMorlNfq:
             fit_loss[t] = result.loss.double().numpy().reshape(k, members).mean(1)
             fit_iter[t] = result.iterations.numpy().reshape(k, members).max(1)
             new_models = StageModels(tuple(th if th is not None else torch.zeros(k, s.n_params, dtype=DTYPE)
-                                           for th, s in zip(thetas, self._specs)),
+                                           for th, s in zip(thetas, self._specs, strict=False)),
                                      trained, counts.copy(), fit_loss, fit_iter)
+        assert new_models is not None
         return new_models
 
     def _next_value(self, q_next: np.ndarray, w_ng: np.ndarray, eps: np.ndarray) -> np.ndarray:
@@ -851,7 +863,7 @@ class BatchedMorlNfq:
         save_learner(self, path)
 
     @classmethod
-    def load(cls, path: str | Path) -> "BatchedMorlNfq":
+    def load(cls, path: str | Path) -> BatchedMorlNfq:
         """A learner that continues exactly as the saved one would have."""
         from morl_control.learning.checkpoint import load_learner
 
@@ -893,7 +905,7 @@ def fit_snapshot(snapshot: RetrainSnapshot) -> RetrainResult:
     with _ThreadLimit(snapshot.config.torch_threads):
         models = fitter._fit_all(snapshot.observations, snapshot.actions, snapshot.rewards, snapshot.counts,
                                  snapshot.old_models, snapshot.weights, snapshot.epsilon)
-    return RetrainResult(models, [rng.bit_generator.state for rng in fitter.train_rngs])
+    return RetrainResult(models, [dict(rng.bit_generator.state) for rng in fitter.train_rngs])
 
 
 class MorlNfq(BatchedMorlNfq):
