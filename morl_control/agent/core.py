@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -94,6 +95,7 @@ class AgentCore:
         self.last_retrain_end_s = 0.0
         self.last_retrain_duration_s = 0.0
         self.checkpoint_failure: str | None = None
+        self.lineage_changed = False
         self.latency = latency.LatencyStats()
         self.last_tick_s = clock()
         self.closed = False
@@ -103,7 +105,7 @@ class AgentCore:
         try:
             if self.checkpoint is not None:
                 self.locks.append(StateFileLock(self.checkpoint, settings.node))
-            replay_from = None
+            replay_from: list[Path] = []
             if self.checkpoint is not None and settings.resume and self.checkpoint.exists():
                 self.learner, replay_from = resume(self, self.checkpoint, requested)
             else:
@@ -122,15 +124,16 @@ class AgentCore:
                 self.learner.q_values(stage, np.zeros((1, 1, 4)))
             if settings.log_path is not None:
                 self.locks.append(StateFileLock(settings.log_path, settings.node))
-            repair_unfinished_logs_in(self, [p.parent for p in (settings.log_path, replay_from) if p is not None])
+            folders = [p.parent for p in ([settings.log_path] if settings.log_path else []) + replay_from]
+            repair_unfinished_logs_in(self, folders)
             self.log = Logbook(settings.log_path, self._log_metadata(), settings.log_fsync,
-                               settings.log_rotate_episodes, logger, on_part_change=self.save_checkpoint,
+                               settings.log_rotate_episodes, logger, on_part_change=self._lineage_changed,
                                weights=lambda: (float(self.weights[0]), float(self.weights[1])),
                                namespace=namespace)
         except BaseException:
             self._release_locks()
             raise
-        retrain_due = recover_from_log(self, replay_from) if replay_from is not None else False
+        retrain_due = recover_from_log(self, replay_from) if replay_from else False
         self.save_checkpoint()  # the lineage (this log) is on disk before the first decision
         mode = ("process" if settings.retrain_mode == "process" else "thread") if settings.background_retrain \
             else "inline"
@@ -295,6 +298,7 @@ class AgentCore:
             self._discard(stale, "its result never arrived")
         self.current = None
         self.log.begin_episode(episode, set(self.awaiting_result), previous_open=False)
+        self._save_if_lineage_changed()
         self.current = EpisodeInProgress(episode, started_s=self.clock())
         self.highest_episode_seen = max(self.highest_episode_seen, episode)
         self._install_finished_retrain()
@@ -324,6 +328,7 @@ class AgentCore:
         was_degraded = self.log.state == DEGRADED
         logged = self.log.end_episode(record.episode)  # first: nothing is learned that the log lacks
         if not learnable:
+            self._save_if_lineage_changed()
             return
         if self.log.enabled and not logged:
             self.unlogged_learned.add(record.episode)
@@ -341,6 +346,8 @@ class AgentCore:
             self.latency.close_window(self.learner.episode_count, self.learner.dataset_size)
         if self.checkpoint is not None and self.learner.episode_count % self.settings.checkpoint_period == 0:
             self.save_checkpoint()
+            self.lineage_changed = False
+        self._save_if_lineage_changed()
         self.publish_status()
 
     def _mark_discarded(self, episode: int, reason: str) -> None:
@@ -356,6 +363,7 @@ class AgentCore:
         if record.episode not in self.discarded:
             self._mark_discarded(record.episode, f"{reason}; {record.transitions()} transitions dropped")
         self.log.episode_left(record.episode)
+        self._save_if_lineage_changed()
         if self.current is record:
             self.current = None
 
@@ -408,6 +416,17 @@ class AgentCore:
                          f"{self.learner.dataset_size} episodes)")
 
     # ------------------------------------------------------------------ status, checkpoint, shutdown
+    def _lineage_changed(self) -> None:
+        """A log part was finished or opened: the checkpoint must name the part now written."""
+        self.lineage_changed = True
+
+    def _save_if_lineage_changed(self) -> None:
+        """Checkpoint after the log changed parts, once the episode that ended a part is learned (a
+        checkpoint taken inside ``end_episode`` would predate it and name a part that lacks it)."""
+        if self.lineage_changed:
+            self.lineage_changed = False
+            self.save_checkpoint()
+
     def status(self) -> dict[str, float]:
         return {"episode_count": self.learner.episode_count, "epsilon": float(self.learner.epsilon()[0]),
                 "sample_episodes": self.learner.dataset_size, "retrain_count": self.retrain_count,
@@ -430,6 +449,7 @@ class AgentCore:
         extra = {"last_learned_episode": int(self.last_learned_episode),
                  "highest_episode_seen": int(self.highest_episode_seen),
                  "log_path": str(self.log.path.resolve()) if self.log.path is not None else "",
+                 "open_log_paths": [str(p.resolve()) for p in self.log.open_paths],
                  "discarded": [int(e) for e in self.discarded.tolist()[-DISCARDED_IN_CHECKPOINT:]],
                  "unlogged": [int(e) for e in self.unlogged_learned.tolist()],
                  "unlogged_count": int(self.unlogged_count),

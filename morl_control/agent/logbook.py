@@ -106,6 +106,11 @@ class Logbook:
         return self.writer.path if self.writer is not None else None
 
     @property
+    def open_paths(self) -> list[Path]:
+        """The parts that may still receive episodes: one draining after a rotation, then the current one."""
+        return [w.path for w in (self.draining, self.writer) if w is not None]
+
+    @property
     def messages_written(self) -> int:
         return sum(w.messages_written for w in (self.writer, self.draining) if w is not None)
 

@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from morl_control.agent.core import AgentCore
 
 
-def resume(core: AgentCore, path: Path, requested: Any) -> tuple[Any, Path | None]:
+def resume(core: AgentCore, path: Path, requested: Any) -> tuple[Any, list[Path]]:
     """The checkpoint's learner, refused when its settings differ from the parameters (unless told)."""
     from morl_control.learning.checkpoint import load_checkpoint
     from morl_control.learning.nfq import MorlNfq
@@ -41,7 +41,10 @@ def resume(core: AgentCore, path: Path, requested: Any) -> tuple[Any, Path | Non
     core.unlogged_count = int(extra.get("unlogged_count", 0))
     core.logger.info(f"resumed from {path}: {learner.episode_count} episodes, {learner.dataset_size} "
                      f"episodes in the sample set")
-    return learner, (Path(extra["log_path"]) if extra.get("log_path") else None)
+    open_parts = [Path(p) for p in extra.get("open_log_paths", []) if p]
+    if not open_parts and extra.get("log_path"):
+        open_parts = [Path(extra["log_path"])]
+    return learner, open_parts
 
 
 def repair_unfinished_logs_in(core: AgentCore, folders: list[Path]) -> None:
@@ -58,19 +61,26 @@ def repair_unfinished_logs_in(core: AgentCore, folders: list[Path]) -> None:
                                     f"(original kept as {path.name}.unfinished)")
 
 
-def recover_from_log(core: AgentCore, log_path: Path) -> bool:
-    """Learn the episodes that the previous run completed after its last checkpoint (they are in its
-    log), and mark the ones it left unfinished as discarded. True when a retrain is due."""
+def recover_from_log(core: AgentCore, log_paths: list[Path]) -> bool:
+    """Learn the episodes that the previous run completed after its last checkpoint (they are in the log
+    parts it had open: the current one, and one still draining after a rotation), and mark the ones it
+    left unfinished as discarded. True when a retrain is due."""
     from morl_control.log import LogError, read_log
 
-    try:
-        contents = read_log(log_path)
-    except LogError as exc:
-        core.logger.error(f"cannot recover episodes after the checkpoint: {exc}")
-        return False
+    records, incomplete, summaries = {}, set(), []
+    for log_path in log_paths:
+        try:
+            contents = read_log(log_path)
+        except LogError as exc:
+            core.logger.error(f"cannot recover episodes after the checkpoint: {exc}")
+            continue
+        records.update({r.episode: r for r in contents.episodes})
+        incomplete |= set(contents.recovery.incomplete_episodes)
+        summaries.append(contents.recovery.summary())
     retrain_due = False
     recovered = 0
-    for record in sorted(contents.episodes, key=lambda r: r.episode):
+    for episode in sorted(records):
+        record = records[episode]
         if record.episode <= core.last_learned_episode or record.episode in core.discarded:
             continue
         weights = np.asarray(record.weights, dtype=float)
@@ -82,11 +92,11 @@ def recover_from_log(core: AgentCore, log_path: Path) -> bool:
         recovered += 1
     core.highest_episode_seen = max(core.highest_episode_seen, core.last_learned_episode)
     core.weights = np.asarray(core.learner.weights[0], dtype=float)
-    interrupted = [e for e in contents.recovery.incomplete_episodes if e > core.last_learned_episode]
+    interrupted = sorted(e for e in incomplete - set(records) if e > core.last_learned_episode)
+    names = ", ".join(str(path) for path in log_paths)
     for episode in interrupted:
         core.highest_episode_seen = max(core.highest_episode_seen, episode)
-        core._mark_discarded(episode, f"interrupted: the previous agent run stopped inside it "
-                                      f"(incomplete in {log_path})")
-    core.logger.info(f"recovered {recovered} episodes from {log_path} after the checkpoint; "
-                     f"discarded interrupted episodes {interrupted}; {contents.recovery.summary()}")
+        core._mark_discarded(episode, f"interrupted: the previous agent run stopped inside it (incomplete in {names})")
+    core.logger.info(f"recovered {recovered} episodes from {names} after the checkpoint; "
+                     f"discarded interrupted episodes {interrupted}; {'; '.join(summaries)}")
     return retrain_due
