@@ -1,4 +1,6 @@
-"""Learner benchmarks: retraining time of the five networks, and learning quality on the simulator.
+"""Learner benchmarks: retraining time of the five networks (the defaults and the paper preset), and
+learning quality on the simulator (the defaults; bench/bench_learning.py covers seeds, weights and
+friction spreads).
 
 Prints the figures and writes bench/results/learner.json. Options: --quick (fewer seeds/episodes),
 --skip-quality, --seeds N, --episodes N.
@@ -18,6 +20,7 @@ from morl_control.learning.nfq import BatchedMorlNfq, LearnerConfig
 from sim_node.process import DeepDrawingProcess
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.machine import with_machine  # noqa: E402
 from bench.reference_lbfgs_autograd import fit_lbfgs_batched_autograd  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "learner.json"
@@ -38,14 +41,14 @@ def random_dataset(learner: BatchedMorlNfq, n: int, seed: int = 0) -> None:
         learner.record_episodes(obs[:, e], actions[:, e], reward[:, e])
 
 
-def bench_retrain_time(sizes=(250, 1000, 4000), repeats: int = 3) -> dict:
+def bench_retrain_time(sizes=(250, 1000, 4000), repeats: int = 3, config: LearnerConfig | None = None) -> dict:
     """Retraining time of one learner (K = 1, the live agent), current fit and the old autograd fit alternated."""
     import morl_control.learning.nfq as nfq_module
 
     fits = {"new": nfq_module.fit_lbfgs_batched, "old": fit_lbfgs_batched_autograd}
     out = {}
     for n in sizes:
-        learner = BatchedMorlNfq(LearnerConfig(), 1, (5, 5), seed=0)
+        learner = BatchedMorlNfq(config or LearnerConfig(), 1, (5, 5), seed=0)
         random_dataset(learner, n)
         learner.retrain()  # first training: Q_old = 0; the timed ones use a previous model, as in operation
         old_models = learner.models
@@ -68,7 +71,9 @@ def bench_retrain_time(sizes=(250, 1000, 4000), repeats: int = 3) -> dict:
                "old_fit_lbfgs_iterations_per_stage": iterations["old"],
                "speedup": float(np.median(times["old"]) / np.median(times["new"]))}
         out[str(n)] = row
-        print(f"retrain |D| = {n:5d} episodes: median {row['median_s']:.3f} s (min {row['min_s']:.3f} s), old fit "
+        label = "paper preset" if config == LearnerConfig.paper() else "defaults"
+        print(f"{label}: retrain |D| = {n:5d} episodes: median {row['median_s']:.3f} s "
+              f"(min {row['min_s']:.3f} s), old fit "
               f"{row['old_fit_median_s']:.3f} s ({row['speedup']:.1f}x); "
               f"L-BFGS iterations per stage {iterations['new']} "
               f"(old {iterations['old']})")
@@ -128,7 +133,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--episodes", type=int, default=1000)
     args = parser.parse_args()
-    results = {"retrain_time": bench_retrain_time((250, 1000) if args.quick else (250, 1000, 4000))}
+    sizes = (250, 1000) if args.quick else (250, 1000, 4000)
+    results = {"retrain_time": bench_retrain_time(sizes),
+               "retrain_time_paper": bench_retrain_time(sizes, config=LearnerConfig.paper())}
     if not args.skip_quality:
         seeds, episodes = (2, 200) if args.quick else (args.seeds, args.episodes)
         results["quality"] = bench_quality(seeds, episodes, 500 if args.quick else 2000)
@@ -144,7 +151,7 @@ def main() -> None:
         finally:
             nfq_module.fit_lbfgs_batched = current
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2))
+    RESULTS.write_text(json.dumps(with_machine(results), indent=2))
     print(f"wrote {RESULTS}")
 
 

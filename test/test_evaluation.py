@@ -10,7 +10,6 @@ from morl_control.learning.evaluation import (
     expectation_deviation,
 )
 from morl_control.learning.nfq import BatchedMorlNfq, LearnerConfig, MorlNfq
-from morl_control.learning.qfunction import LbfgsSettings
 from morl_interfaces.scalarization import WeightsError, harmonic_mean
 
 from synthetic_mdp import NORMALIZER, ConflictMdp, run_learner
@@ -35,14 +34,15 @@ def test_expectation_deviation_rejects_bad_input():
         expectation_deviation(np.zeros((3, 5, 2)), np.zeros((3, 2)), (-1, 5))
 
 
-def test_dataset_expectation_deviation_matches_models():
-    learner = MorlNfq(LearnerConfig(retrain_every=30, epsilon0=1.0, epsilon_decay=0.0,
-                                    hidden_layers=((5,), (10, 10), (10, 10), (10, 10), (10, 10)),
-                                    lbfgs=LbfgsSettings(max_iter=30)), (5, 5), seed=0, normalizer=NORMALIZER)
+@pytest.mark.parametrize("preset", [{"preset": "paper"}, {}])  # the paper's row state, the default history
+def test_dataset_expectation_deviation_matches_models(preset):
+    learner = MorlNfq(LearnerConfig.from_dict({**preset, "retrain_every": 30, "epsilon0": 1.0, "epsilon_decay": 0.0,
+                                               "hidden_layers": [[5], [10, 10], [10, 10], [10, 10], [10, 10]],
+                                               "lbfgs": {"max_iter": 30}}), (5, 5), seed=0, normalizer=NORMALIZER)
     run_learner(learner, ConflictMdp(0), 30)
     d = dataset_expectation_deviation(learner)
     obs, actions, rewards = learner.dataset(0)
-    q4 = learner.q_values(4, obs[None, :, 4])[0][np.arange(30), actions[:, 4]]
+    q4 = learner.q_values(4, obs[None, :, :5])[0][np.arange(30), actions[:, 4]]  # histories: rows 0..4
     w = np.array([5.0, 5.0])
     np.testing.assert_allclose(d[:, 4], harmonic_mean(q4, w) - harmonic_mean(rewards, w))
 
@@ -56,6 +56,7 @@ def test_greedy_evaluation_of_untrained_learners_runs_the_lowest_bhf_on_common_f
     expected = sim.simulate_schedules(np.zeros((20, 5), dtype=int), friction)["rewards"]
     np.testing.assert_allclose(result.rewards[0], expected, atol=1e-9)
     np.testing.assert_allclose(result.rewards[1], expected, atol=1e-9)
+    np.testing.assert_array_equal(result.friction, friction)  # the episodes' friction comes with the results
     h = harmonic_mean(expected, np.array([9.0, 1.0]))
     assert result.mean_h[1] == pytest.approx(h.mean())
     assert result.sem_h[1] == pytest.approx(h.std(ddof=1) / np.sqrt(20))

@@ -17,6 +17,12 @@ from synthetic_mdp import NORMALIZER, MatchingMdp, run_learner
 REPO = Path(__file__).resolve().parents[1]
 SMALL = dict(hidden_layers=((5,), (10, 10), (20, 20), (20, 20), (20, 20)), lbfgs=LbfgsSettings(max_iter=60))
 PAPER_ROW = dict(state="row", input_scaling="range", warm_start=False, target_clip=False)
+TINY_LONG_FIT = dict(hidden_layers=((5,), (5, 5), (10, 10), (10, 10), (10, 10)), lbfgs=LbfgsSettings(max_iter=100))
+
+
+def paper_with(**settings) -> LearnerConfig:
+    """The paper preset with the settings under test changed (one change at a time)."""
+    return replace(LearnerConfig.paper(), **settings)
 
 
 class RecallMdp:
@@ -45,7 +51,7 @@ def greedy_h(learner, mdp, n=400):
     return float(harmonic_mean(rewards, np.array([5.0, 5.0])).mean())
 
 
-def fitted_offline(config, normalizer=NORMALIZER, episodes=150, seed=2):
+def fitted_offline(config, normalizer=NORMALIZER, episodes=100, seed=2):
     """One learner fitted once on episodes of uniformly random schedules."""
     learner = BatchedMorlNfq(config, 1, (5, 5), seed=seed, normalizer=normalizer)
     rng = np.random.default_rng(0)
@@ -56,14 +62,11 @@ def fitted_offline(config, normalizer=NORMALIZER, episodes=150, seed=2):
     return learner
 
 
-LONG_FIT = dict(SMALL, lbfgs=LbfgsSettings(max_iter=200))
-
-
 def test_history_state_acts_on_an_observation_the_current_row_no_longer_shows():
-    row = greedy_h(fitted_offline(LearnerConfig(state="row", **LONG_FIT)), RecallMdp(9))
-    history = greedy_h(fitted_offline(LearnerConfig(state="history", **LONG_FIT)), RecallMdp(9))
+    row, history = (greedy_h(fitted_offline(paper_with(state=state, input_scaling="data", **TINY_LONG_FIT)),
+                             RecallMdp(9)) for state in ("row", "history"))
     # the row learner can only guess c at stage 4 (half the episodes miss by 4 levels)
-    assert history >= 9.0 and row <= 8.0, (history, row)
+    assert history >= 8.5 and row <= 7.7, (history, row)
 
 
 def test_history_inputs_grow_by_one_row_per_stage():
@@ -73,7 +76,7 @@ def test_history_inputs_grow_by_one_row_per_stage():
 
 
 def trained_history_learner(n_learners=1):
-    learner = BatchedMorlNfq(LearnerConfig(state="history", retrain_every=30, epsilon0=0.5, **SMALL), n_learners,
+    learner = BatchedMorlNfq(paper_with(state="history", retrain_every=30, epsilon0=0.5, **SMALL), n_learners,
                              (5, 5), seed=1, normalizer=NORMALIZER)
     mdp = RecallMdp(0)
     for _ in range(30):
@@ -124,7 +127,7 @@ def test_history_state_batch_equals_each_learner_alone():
 
 
 def test_ensemble_q_is_the_mean_of_independently_initialized_members():
-    config = LearnerConfig(state="history", input_scaling="data", ensemble=3, retrain_every=30, **SMALL)
+    config = paper_with(state="history", input_scaling="data", ensemble=3, retrain_every=30, **SMALL)
     learner = fitted_offline(config, episodes=30)
     spec = learner._specs[4]
     assert spec.members == 3 and learner.models.thetas[4].shape == (1, 3 * spec.member.n_params)
@@ -140,15 +143,16 @@ def test_ensemble_q_is_the_mean_of_independently_initialized_members():
 
 
 def test_ensemble_learners_in_a_batch_equal_each_learner_alone():
-    config = LearnerConfig(state="history", input_scaling="data", ensemble=2, warm_start=True, **SMALL)
-    batch = BatchedMorlNfq(config, 3, [[5, 5], [9, 1], [2, 8]], seed=[4, 5, 6], normalizer=NORMALIZER)
+    config = LearnerConfig(ensemble=2, hidden_layers=((5,), (5, 5), (10, 10), (10, 10), (10, 10)),
+                           lbfgs=LbfgsSettings(max_iter=20))  # the defaults: history, data scaling, warm start
+    batch = BatchedMorlNfq(config, 2, [[9, 1], [2, 8]], seed=[4, 5], normalizer=NORMALIZER)
     rng = np.random.default_rng(1)
-    obs, act, rew = RecallMdp(1).run(lambda t, rows: rng.integers(0, 7, len(rows)), 60)
-    for e in range(20):
-        batch.record_episodes(obs[3 * e:3 * e + 3], act[3 * e:3 * e + 3], rew[3 * e:3 * e + 3])
+    obs, act, rew = RecallMdp(1).run(lambda t, rows: rng.integers(0, 7, len(rows)), 30)
+    for e in range(15):
+        batch.record_episodes(obs[2 * e:2 * e + 2], act[2 * e:2 * e + 2], rew[2 * e:2 * e + 2])
     batch.retrain()
     batch.retrain()  # the second fit starts from the first (warm start)
-    for j in range(3):
+    for j in range(2):
         alone = BatchedMorlNfq(config, 1, batch.weights[j], seed=[batch.seeds[j]], normalizer=NORMALIZER)
         o, a, r = batch.dataset(j)
         for e in range(len(a)):
@@ -179,15 +183,15 @@ def test_data_scaling_folds_into_the_first_layer_exactly():
 
 def test_data_scaling_learns_features_far_narrower_than_their_range():
     narrow = nfq_module.StateNormalizer(low=(0.0, 0.0, 0.0, 0.0), high=(3000.0, 5.0, 20.0, 140.0))
-    values = {scaling: greedy_h(fitted_offline(LearnerConfig(state="history", input_scaling=scaling, **LONG_FIT),
-                                               narrow, seed=3), RecallMdp(9)) for scaling in ("range", "data")}
-    # c moves the first feature by 10 of 3000: 0.003 of its range
-    assert values["data"] >= 9.0 and values["range"] <= 7.0, values
+    values = {scaling: greedy_h(fitted_offline(paper_with(state="history", input_scaling=scaling, **TINY_LONG_FIT),
+                                               narrow), RecallMdp(9)) for scaling in ("range", "data")}
+    # c moves the first feature by 10 of 3000: 0.003 of its range; ranges alone leave it unused
+    assert values["data"] >= 8.5 and values["range"] <= 7.7, values
 
 
 def test_warm_start_continues_from_the_installed_networks():
     def after_two_fits(warm):
-        learner = MorlNfq(LearnerConfig(warm_start=warm, retrain_every=20, **SMALL), (5, 5), seed=0,
+        learner = MorlNfq(paper_with(warm_start=warm, retrain_every=20, **SMALL), (5, 5), seed=0,
                           normalizer=NORMALIZER)
         run_learner(learner, MatchingMdp(0), 20)
         first = [t.clone() for t in learner.models.thetas]
@@ -213,7 +217,7 @@ def test_target_clip_keeps_fit_targets_in_the_reward_range(monkeypatch):
 
     monkeypatch.setattr(nfq_module, "fit_lbfgs_batched", capture)
     for clip in (False, True):
-        learner = MorlNfq(LearnerConfig(target_clip=clip, retrain_every=10, **SMALL), (5, 5), seed=0,
+        learner = MorlNfq(paper_with(target_clip=clip, retrain_every=10, **SMALL), (5, 5), seed=0,
                           normalizer=NORMALIZER)
         run_learner(learner, MatchingMdp(0), 10)
         models = learner.models

@@ -1,4 +1,6 @@
 """The MORL-NFQ learner: learning on synthetic MDPs, variants, reconfiguration, seeds, checkpoints, bad input."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -14,6 +16,11 @@ from synthetic_mdp import NORMALIZER, ConflictMdp, MatchingMdp, run_learner
 SMALL = dict(hidden_layers=((5,), (10, 10), (20, 20), (20, 20), (20, 20)), lbfgs=LbfgsSettings(max_iter=60))
 
 
+def paper(**settings) -> LearnerConfig:
+    """The paper preset with ``settings`` changed (the tests of the paper's method)."""
+    return replace(LearnerConfig.paper(), **settings)
+
+
 def greedy_value(learner, mdp, n=400, weights=(5.0, 5.0)):
     _, _, rewards = mdp.run(lambda t, rows: learner.greedy_actions(t, rows[None])[0], n)
     return float(harmonic_mean(rewards, np.asarray(weights, float)).mean())
@@ -27,7 +34,7 @@ def episode(mdp_seed=0):
 
 @pytest.mark.parametrize("update", ["off_policy", "on_policy"])
 def test_both_update_modes_learn_the_optimal_policy(update):
-    learner = MorlNfq(LearnerConfig(update=update, retrain_every=25, **SMALL), (5, 5), seed=1, normalizer=NORMALIZER)
+    learner = MorlNfq(paper(update=update, retrain_every=25, **SMALL), (5, 5), seed=1, normalizer=NORMALIZER)
     run_learner(learner, MatchingMdp(0), 250)
     value = greedy_value(learner, MatchingMdp(99))
     random_rewards = MatchingMdp(98).run(lambda t, rows: np.random.default_rng(t).integers(0, 7, len(rows)), 400)[2]
@@ -43,7 +50,7 @@ def test_expectation_deviation_off_policy_biased_on_policy_unbiased():
     config = dict(retrain_every=25, epsilon0=0.3, epsilon_decay=0.0, **SMALL)
     deviations = {}
     for update in ("off_policy", "on_policy"):
-        learner = MorlNfq(LearnerConfig(update=update, **config), (5, 5), seed=1, normalizer=NORMALIZER)
+        learner = MorlNfq(paper(update=update, **config), (5, 5), seed=1, normalizer=NORMALIZER)
         rewards, q_taken = run_learner(learner, ConflictMdp(0, noise=0.3), 250)
         deviations[update] = expectation_deviation(q_taken, rewards, (5, 5))[100:]  # after warm-up
     off, on = deviations["off_policy"], deviations["on_policy"]
@@ -58,7 +65,7 @@ def test_expectation_deviation_off_policy_biased_on_policy_unbiased():
 
 @pytest.mark.parametrize("variant", ["morl", "relabelled"])  # vector and scalar Q networks
 def test_batched_learners_equal_each_learner_alone(variant):
-    config = LearnerConfig(variant=variant, retrain_every=10, update="on_policy", **SMALL)
+    config = paper(variant=variant, retrain_every=10, update="on_policy", **SMALL)
     seeds = [11, 12, 13, 14]
     batch = BatchedMorlNfq(config, 4, [[5, 5], [9, 1], [1, 9], [3, 7]], seeds, NORMALIZER)
     mdps = [MatchingMdp(100 + j) for j in range(4)]
@@ -94,7 +101,7 @@ def test_batched_learners_equal_each_learner_alone(variant):
 
 def test_same_seed_same_results_and_different_seed_differs():
     def run(seed):
-        learner = MorlNfq(LearnerConfig(retrain_every=10, **SMALL), (5, 5), seed=seed, normalizer=NORMALIZER)
+        learner = MorlNfq(paper(retrain_every=10, **SMALL), (5, 5), seed=seed, normalizer=NORMALIZER)
         rewards, q = run_learner(learner, MatchingMdp(3), 20)
         return rewards, q, learner.models.thetas[2]
 
@@ -104,8 +111,8 @@ def test_same_seed_same_results_and_different_seed_differs():
 
 
 def test_reconfiguration_keeps_data_and_baseline_empties_it():
-    morl = MorlNfq(LearnerConfig(retrain_every=10, **SMALL), (9, 1), seed=0, normalizer=NORMALIZER)
-    base = MorlNfq(LearnerConfig(variant="baseline", retrain_every=10, **SMALL), (9, 1), seed=0, normalizer=NORMALIZER)
+    morl = MorlNfq(paper(retrain_every=10, **SMALL), (9, 1), seed=0, normalizer=NORMALIZER)
+    base = MorlNfq(paper(variant="baseline", retrain_every=10, **SMALL), (9, 1), seed=0, normalizer=NORMALIZER)
     for learner in (morl, base):
         run_learner(learner, MatchingMdp(0), 20)
         assert learner.dataset_size == 20 and learner.models.trained[0]
@@ -120,7 +127,7 @@ def test_reconfiguration_keeps_data_and_baseline_empties_it():
 
 
 def test_relabelled_targets_follow_new_weights():
-    learner = MorlNfq(LearnerConfig(variant="relabelled", retrain_every=40, epsilon0=1.0, epsilon_decay=0.0, **SMALL),
+    learner = MorlNfq(paper(variant="relabelled", retrain_every=40, epsilon0=1.0, epsilon_decay=0.0, **SMALL),
                       (9, 1), seed=0, normalizer=NORMALIZER)
     run_learner(learner, ConflictMdp(0), 40)
     obs, actions, rewards = learner.dataset(0)
@@ -142,7 +149,7 @@ def test_relabelled_targets_follow_new_weights():
 
 
 def test_weight_conditioned_serves_a_new_weight_zero_shot():
-    learner = MorlNfq(LearnerConfig(variant="weight_conditioned", retrain_every=60, epsilon0=1.0, epsilon_decay=0.0,
+    learner = MorlNfq(paper(variant="weight_conditioned", retrain_every=60, epsilon0=1.0, epsilon_decay=0.0,
                                     **SMALL), (5, 5), seed=0, normalizer=NORMALIZER)
     run_learner(learner, ConflictMdp(0), 60)
     start = np.array([0.0, 0.0, 0.0, 10.0])
@@ -154,7 +161,7 @@ def test_weight_conditioned_serves_a_new_weight_zero_shot():
 
 
 def test_background_retrain_acts_on_old_models_until_installed():
-    learner = MorlNfq(LearnerConfig(retrain_every=10, **SMALL), (5, 5), seed=0, normalizer=NORMALIZER)
+    learner = MorlNfq(paper(retrain_every=10, **SMALL), (5, 5), seed=0, normalizer=NORMALIZER)
     mdp = MatchingMdp(0)
     for _ in range(10):
         obs, act, rew = mdp.run(lambda t, rows: np.zeros(len(rows), dtype=int), 1)
@@ -166,8 +173,9 @@ def test_background_retrain_acts_on_old_models_until_installed():
     assert learner.models.trained[0] and np.any(learner.act(1, obs[0, 1]).q_table != 0)
 
 
-def test_checkpoint_round_trip_continues_identically(tmp_path):
-    learner = MorlNfq(LearnerConfig(retrain_every=15, update="on_policy", **SMALL), (3, 7), seed=5,
+@pytest.mark.parametrize("base", [LearnerConfig.paper(), LearnerConfig()], ids=["paper", "default"])
+def test_checkpoint_round_trip_continues_identically(tmp_path, base):
+    learner = MorlNfq(replace(base, retrain_every=15, update="on_policy", **SMALL), (3, 7), seed=5,
                       normalizer=NORMALIZER)
     run_learner(learner, MatchingMdp(0), 20)
     learner.set_weights((6, 4))
@@ -183,7 +191,7 @@ def test_checkpoint_round_trip_continues_identically(tmp_path):
 
 
 def test_batched_checkpoint_round_trip(tmp_path):
-    batch = BatchedMorlNfq(LearnerConfig(variant="baseline", retrain_every=5, **SMALL), 2, (5, 5), 3, NORMALIZER)
+    batch = BatchedMorlNfq(paper(variant="baseline", retrain_every=5, **SMALL), 2, (5, 5), 3, NORMALIZER)
     obs, act, rew = episode()
     for _ in range(5):
         batch.record_episodes(np.stack([obs, obs]), np.stack([act, act]), np.stack([rew, rew]))
@@ -196,7 +204,7 @@ def test_batched_checkpoint_round_trip(tmp_path):
 
 
 def test_tampered_foreign_and_missing_checkpoints_raise_clear_errors(tmp_path):
-    learner = MorlNfq(LearnerConfig(**SMALL), seed=0, normalizer=NORMALIZER)
+    learner = MorlNfq(paper(**SMALL), seed=0, normalizer=NORMALIZER)
     learner.record_episode(*episode())
     path = tmp_path / "ok.pt"
     learner.save(path)
@@ -237,7 +245,7 @@ def test_tampered_foreign_and_missing_checkpoints_raise_clear_errors(tmp_path):
     (lambda o, a, r: (o, a, r[:1]), EpisodeError, "reward must have shape"),
 ])
 def test_bad_episodes_raise_and_leave_data_unchanged(mutate, error, message):
-    learner = MorlNfq(LearnerConfig(**SMALL), seed=0, normalizer=NORMALIZER)
+    learner = MorlNfq(paper(**SMALL), seed=0, normalizer=NORMALIZER)
     good = episode()
     learner.record_episode(*good)
     before = learner.dataset(0)
@@ -251,17 +259,17 @@ def test_bad_episodes_raise_and_leave_data_unchanged(mutate, error, message):
 @pytest.mark.parametrize("weights, message", [((np.nan, 1), "finite"), ((-1, 5), "non-negative"),
                                               ((0, 0), "all zero"), ((1, 2, 3), "2 components")])
 def test_bad_weights_raise_and_change_nothing(weights, message):
-    learner = MorlNfq(LearnerConfig(**SMALL), (4, 6), seed=0, normalizer=NORMALIZER)
+    learner = MorlNfq(paper(**SMALL), (4, 6), seed=0, normalizer=NORMALIZER)
     learner.record_episode(*episode())
     with pytest.raises(WeightsError, match=message):
         learner.set_weights(weights)
     assert learner.weights.tolist() == [[4.0, 6.0]] and learner.dataset_size == 1
     with pytest.raises(WeightsError):
-        MorlNfq(LearnerConfig(**SMALL), weights, seed=0, normalizer=NORMALIZER)
+        MorlNfq(paper(**SMALL), weights, seed=0, normalizer=NORMALIZER)
 
 
 def test_bad_act_arguments_raise():
-    learner = MorlNfq(LearnerConfig(**SMALL), seed=0, normalizer=NORMALIZER)
+    learner = MorlNfq(paper(**SMALL), seed=0, normalizer=NORMALIZER)
     with pytest.raises(EpisodeError, match="shape"):
         learner.act(0, np.zeros(3))
     with pytest.raises(EpisodeError, match="NaN"):
@@ -271,7 +279,7 @@ def test_bad_act_arguments_raise():
 
 
 def test_epsilon_schedule_restarts_per_task_and_explores_uniformly_before_training():
-    learner = MorlNfq(LearnerConfig(retrain_every=1000, **SMALL), (5, 5), seed=0, normalizer=NORMALIZER)
+    learner = MorlNfq(paper(retrain_every=1000, **SMALL), (5, 5), seed=0, normalizer=NORMALIZER)
     obs, act, rew = episode()
     for _ in range(30):
         learner.record_episode(obs, act, rew)
@@ -282,7 +290,7 @@ def test_epsilon_schedule_restarts_per_task_and_explores_uniformly_before_traini
     actions = [learner.act(1, obs[1]).action for _ in range(300)]
     counts = np.bincount(actions, minlength=7)
     assert counts.min() > 20
-    glob = MorlNfq(LearnerConfig(epsilon_index="global", **SMALL), (5, 5), seed=0, normalizer=NORMALIZER)
+    glob = MorlNfq(paper(epsilon_index="global", **SMALL), (5, 5), seed=0, normalizer=NORMALIZER)
     for _ in range(30):
         glob.record_episode(obs, act, rew)
     glob.set_weights((2, 8))
@@ -317,7 +325,7 @@ def test_retraining_in_small_prediction_and_fit_groups_changes_nothing(monkeypat
     def trained(group_rows, group_samples):
         monkeypatch.setattr(nfq_module, "PREDICT_GROUP_ROWS", group_rows)
         monkeypatch.setattr(qfunction_module, "MAX_GROUP_SAMPLES", group_samples)
-        batch = BatchedMorlNfq(LearnerConfig(variant="weight_conditioned", retrain_every=10, **SMALL), 3,
+        batch = BatchedMorlNfq(paper(variant="weight_conditioned", retrain_every=10, **SMALL), 3,
                                [[5, 5], [9, 1], [2, 8]], [1, 2, 3], NORMALIZER)
         obs, act, rew = episode()
         rng = np.random.default_rng(0)

@@ -67,26 +67,28 @@ class EpisodeError(ValueError):
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    """All learner settings; defaults are the seed paper's values (see docs/learner.md)."""
+    """All learner settings. The defaults are the paper's method with the changes docs/learner.md
+    measures (history state, data input scaling, scalarized off-policy maximum, epsilon0 0.2, warm-started
+    fits of 150 L-BFGS steps, ensembles of 3); ``paper()`` gives the paper's settings."""
 
     variant: str = "morl"
     update: str = "off_policy"  # "off_policy" (Q-learning target) or "on_policy" (SARSA, a' sampled)
-    off_policy_max: str = "componentwise"  # or "scalarized": a' = argmax_a f(Q_t+1(s', a), w)
+    off_policy_max: str = "scalarized"  # a' = argmax_a f(Q_t+1(s', a), w), or "componentwise" (the paper's)
     scalarization: str = "harmonic"
-    state: str = "row"  # "row": the stage's observation row; "history": the episode's rows so far
-    input_scaling: str = "range"  # "range": observation ranges only; "data": also standardized over D per fit
+    state: str = "history"  # "history": the episode's rows so far; "row": the stage's observation row (paper)
+    input_scaling: str = "data"  # "data": standardized over D at each fit; "range": observation ranges only
     hidden_layers: tuple[tuple[int, ...], ...] = ((5,), (10, 10), (50, 50), (50, 50), (50, 50))
     retrain_every: int = 50
     learning_rate: float = 0.7
     discount: float = 1.0
-    epsilon0: float = 0.1
+    epsilon0: float = 0.2
     epsilon_decay: float = 1e-3
     epsilon_index: str = "task"
     random_ties: bool = True
     reward_scale: float = 10.0
-    ensemble: int = 1  # networks per stage, fitted from independent inits; Q is their mean
+    ensemble: int = 3  # networks per stage, fitted from independent inits; Q is their mean
     target_clip: bool = False  # clip fit targets to the reward range [0, reward_scale]
-    warm_start: bool = False  # start each fit from the installed networks instead of a fresh init
+    warm_start: bool = True  # start each fit from the installed networks instead of a fresh init
     weight_grid: tuple[tuple[float, float], ...] = tuple((10.0 - k, float(k)) for k in range(1, 10))
     torch_threads: int = 1
     lbfgs: LbfgsSettings = field(default_factory=LbfgsSettings)

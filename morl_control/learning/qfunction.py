@@ -138,7 +138,7 @@ class FitResult:
 class LbfgsSettings:
     """Bounds of the batched L-BFGS fit (per learner)."""
 
-    max_iter: int = 50
+    max_iter: int = 150
     history_size: int = 10
     tolerance_grad: float = 1e-6
     tolerance_change: float = 1e-9

@@ -1,0 +1,308 @@
+"""Learning quality that cannot hide a tail: seeds x weights x friction spreads, on the default process.
+
+For every learner configuration (default: the learner's defaults and the paper preset), every friction
+spread and every weight, ``--seeds`` learners train ``--episodes`` episodes each; all learners of all
+configurations run in lockstep on one vectorized simulator, and learner j of every configuration meets
+the same friction values (common random numbers). Each learner's greedy policy is then evaluated on
+``--eval-episodes`` fresh episodes (``evaluate_greedy``; the same friction values for every learner of a
+spread). Reported per configuration, spread and weight: worst, mean and a bootstrap 95 % CI over seeds
+of the greedy H as fractions of the clairvoyant oracle and of the best open-loop schedule; the feedback
+gain, (H - open loop) / (Bayes feedback - open loop), where the Bayes feedback policy of
+``sim_node.solution_space`` beats open loop by more than 1 %; and the distinct schedules the policy
+plays at each friction level. Zero-shot reconfiguration (part ``zero_shot``): learners of the
+weight-conditioned, relabelled and MORL variants trained at w = (5, 5) switch to weights never trained
+on (w_thickness 2.5 and 6.5) and are evaluated at once, as fractions of the oracle for the new weights.
+
+    nice -n 10 python bench/bench_learning.py                  # both parts, the full grid
+    nice -n 10 python bench/bench_learning.py --parts grid     # the parts run as separate processes too
+    python bench/bench_learning.py --seeds 2 --episodes 200 --weights 8,2 --frictions beta_3_15 --parts grid
+
+Writes bench/results/learning.json (part ``grid``, ``--out``) and bench/results/learning_zero_shot.json
+(part ``zero_shot``, ``--zero-shot-out``), each with the machine (``bench/machine.py``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from morl_control.learning.evaluation import GreedyEvaluation, evaluate_greedy
+from morl_control.learning.nfq import BatchedMorlNfq, ConfigError, LearnerConfig, StateNormalizer
+from sim_node import solution_space
+from sim_node.process import DeepDrawingProcess, ProcessConfig, sample_friction
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import with_machine  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "learning.json"
+ZERO_SHOT_RESULTS = RESULTS.with_name("learning_zero_shot.json")
+PARTS = ("grid", "zero_shot")
+# Friction spreads: mu = ceil(0.14 Beta(alpha, beta) / 0.014) * 0.014 (sim_node.process.sample_friction).
+# beta_3_15 is the default process's; beta_1_75_5 the wider spread of the authors' published environment.
+FRICTIONS = {"beta_3_15": {"alpha": 3.0, "beta": 15.0}, "beta_1_75_5": {"alpha": 1.75, "beta": 5.0}}
+WEIGHTS = ((9.0, 1.0), (8.0, 2.0), (5.0, 5.0), (2.0, 8.0))
+CONFIGS = {"default": {}, "paper": {"preset": "paper"}}
+ZERO_SHOT_TRAIN = (5.0, 5.0)
+ZERO_SHOT_WEIGHTS = ((7.5, 2.5), (3.5, 6.5))
+ZERO_SHOT_VARIANTS = ("weight_conditioned", "relabelled", "morl")
+FEEDBACK_MARGIN = 0.01  # the feedback gain is reported where Bayes feedback beats open loop by more than this
+BOOTSTRAP = 10000
+SCHEDULE_SHARE = 0.01  # a schedule "played" at a friction level: at least this share of that level's episodes
+
+
+@dataclass
+class Group:
+    """One configuration's learners for one friction spread: K = seeds x weights, weight-major."""
+
+    config_name: str
+    friction_name: str
+    process: ProcessConfig
+    learner: BatchedMorlNfq
+    weights: np.ndarray  # (K, 2)
+
+
+def process_for(friction: str) -> ProcessConfig:
+    return ProcessConfig.from_dict({"friction": FRICTIONS[friction]})
+
+
+def train_lockstep(groups: Sequence[Group], episodes: int, seed: int, log) -> dict[str, float]:
+    """Train every group's learners on one vectorized simulator; returns fit seconds per group."""
+    sim = DeepDrawingProcess(groups[0].process, seed=seed)
+    friction_rngs = {name: np.random.default_rng([seed, i]) for i, name in enumerate(FRICTIONS)}
+    slots: dict[str, int] = {}
+    for g in groups:
+        if slots.setdefault(g.friction_name, g.learner.n_learners) != g.learner.n_learners:
+            raise ValueError("the groups of one friction spread must have the same number of learners")
+    sizes = [g.learner.n_learners for g in groups]
+    edges = np.concatenate([[0], np.cumsum(sizes)])
+    fit_s = {f"{g.config_name}/{g.friction_name}": 0.0 for g in groups}
+    start = time.perf_counter()
+    for episode in range(episodes):
+        # one draw per learner slot and spread: every configuration meets the same values
+        draws = {name: sample_friction(process_for(name), friction_rngs[name], n) for name, n in slots.items()}
+        mu = np.concatenate([draws[g.friction_name] for g in groups])
+        obs = sim.reset(len(mu), friction=mu)
+        rows, actions = [obs], np.zeros((len(mu), 5), dtype=np.int64)
+        for t in range(5):
+            actions[:, t] = np.concatenate([g.learner.act(t, obs[a:b]).actions
+                                            for g, a, b in zip(groups, edges[:-1], edges[1:], strict=True)])
+            obs, reward, _, _ = sim.step(actions[:, t])
+            rows.append(obs)
+        rows = np.stack(rows, 1)
+        for g, a, b in zip(groups, edges[:-1], edges[1:], strict=True):
+            if g.learner.record_episodes(rows[a:b], actions[a:b], reward[a:b]):
+                t0 = time.perf_counter()
+                g.learner.retrain()
+                fit_s[f"{g.config_name}/{g.friction_name}"] += time.perf_counter() - t0
+        if (episode + 1) % 100 == 0:
+            log(f"  episode {episode + 1}/{episodes}, {time.perf_counter() - start:.0f} s; fit s: "
+                + ", ".join(f"{k} {v:.0f}" for k, v in fit_s.items()))
+    return fit_s
+
+
+def bootstrap_ci(values: np.ndarray, rng: np.random.Generator) -> list[float]:
+    """95 % percentile bootstrap CI of the mean over seeds."""
+    means = rng.choice(values, size=(BOOTSTRAP, len(values)), replace=True).mean(1)
+    return [float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))]
+
+
+def schedules_per_level(evaluation: GreedyEvaluation, j: int, levels: np.ndarray) -> dict[str, Any]:
+    """Distinct schedules learner j plays at each friction level (at least SCHEDULE_SHARE of its episodes)."""
+    out = {}
+    for level in levels:
+        at = np.isclose(evaluation.friction, level)
+        if not at.any():
+            continue
+        schedules, counts = np.unique(evaluation.schedules[j, at], axis=0, return_counts=True)
+        played = counts >= SCHEDULE_SHARE * at.sum()
+        out[f"{level:.3f}"] = {"episodes": int(at.sum()), "distinct": int(played.sum()),
+                               "most_played": schedules[np.argmax(counts)].tolist()}
+    return out
+
+
+def summarize(values: np.ndarray, rng: np.random.Generator) -> dict[str, Any]:
+    return {"worst": float(values.min()), "mean": float(values.mean()), "ci95": bootstrap_ci(values, rng),
+            "per_seed": [round(float(v), 5) for v in values]}
+
+
+def oracle_rows(process: ProcessConfig, weights: Sequence[Sequence[float]]) -> dict[tuple[float, float], dict]:
+    space = solution_space.enumerate_solution_space(process)
+    table = solution_space.oracle_table(space, [tuple(w) for w in weights], feedback_samples=4000)
+    return {(row["w_infeed"], row["w_thickness"]): row for row in table["rows"]}, space
+
+
+def evaluate_group(group: Group, oracle: dict, space, eval_episodes: int, seeds: int, rng) -> dict[str, Any]:
+    weights = group.weights
+    clairvoyant = np.array([oracle[tuple(w)]["clairvoyant"] for w in weights])
+    evaluation = evaluate_greedy(group.learner, eval_episodes, process_config=group.process, seed=99,
+                                 oracle=clairvoyant)
+    out = {}
+    for w in dict.fromkeys(map(tuple, weights)):
+        rows = [j for j, wj in enumerate(map(tuple, weights)) if wj == w]
+        o = oracle[w]
+        h = evaluation.mean_h[rows]
+        gap = o["feedback_after_stage2"] - o["open_loop"]
+        entry = {
+            "oracle": {"clairvoyant": o["clairvoyant"], "best_open_loop": o["open_loop"],
+                       "best_open_loop_schedule": o["open_loop_schedule"],
+                       "bayes_feedback": o["feedback_after_stage2"]},
+            "greedy_h": summarize(h, rng), "greedy_h_sem_mean": float(evaluation.sem_h[rows].mean()),
+            "fraction_of_clairvoyant": summarize(h / o["clairvoyant"], rng),
+            "fraction_of_open_loop": summarize(h / o["open_loop"], rng),
+            "seeds_above_open_loop": int(np.sum(h > o["open_loop"])),
+            "failure_rate_mean": float(evaluation.failure_rate[rows].mean()),
+        }
+        if gap > FEEDBACK_MARGIN * o["open_loop"]:
+            entry["feedback_gain"] = summarize((h - o["open_loop"]) / gap, rng)
+        else:
+            entry["feedback_gain"] = None  # feedback adds at most FEEDBACK_MARGIN: no gap to close
+        entry["schedules_per_friction_level"] = [schedules_per_level(evaluation, j, space.friction_levels)
+                                                 for j in rows]
+        entry["distinct_schedules_max_over_levels"] = [max(v["distinct"] for v in s.values())
+                                                       for s in entry["schedules_per_friction_level"]]
+        out[f"w_{w[0]:g}_{w[1]:g}"] = entry
+    assert len(out) * seeds == len(weights)
+    return out
+
+
+def zero_shot(config_overrides: dict, seeds: Sequence[int], episodes: int, eval_episodes: int, seed: int,
+              log) -> dict[str, Any]:
+    """Variants trained at ZERO_SHOT_TRAIN on the default process, evaluated right after a switch."""
+    process = ProcessConfig()
+    groups = []
+    for variant in ZERO_SHOT_VARIANTS:
+        config = LearnerConfig.from_dict({**config_overrides, "variant": variant})
+        learner = BatchedMorlNfq(config, len(seeds), ZERO_SHOT_TRAIN, seed=list(seeds),
+                                 normalizer=StateNormalizer.from_process_config(process))
+        groups.append(Group(variant, "beta_3_15", process, learner, np.tile(ZERO_SHOT_TRAIN, (len(seeds), 1))))
+    fit_s = train_lockstep(groups, episodes, seed, log)
+    oracle, _ = oracle_rows(process, [ZERO_SHOT_TRAIN, *ZERO_SHOT_WEIGHTS])
+    rng = np.random.default_rng(0)
+    out: dict[str, Any] = {"trained_at": list(ZERO_SHOT_TRAIN), "fit_s": fit_s}
+    for g in groups:
+        row: dict[str, Any] = {}
+        for w in (ZERO_SHOT_TRAIN, *ZERO_SHOT_WEIGHTS):
+            g.learner.set_weights(w)
+            ev = evaluate_greedy(g.learner, eval_episodes, process_config=process, seed=99,
+                                 oracle=oracle[w]["clairvoyant"])
+            row[f"w_{w[0]:g}_{w[1]:g}"] = {"fraction_of_clairvoyant": summarize(ev.oracle_fraction, rng),
+                                           "fraction_of_open_loop": summarize(ev.mean_h / oracle[w]["open_loop"], rng)}
+        out[g.config_name] = row
+    return out
+
+
+def parse_weights(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"weights must be 'w_infeed,w_thickness', got {text!r}") from None
+    return a, b
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=8, help="learners per configuration, spread and weight")
+    parser.add_argument("--first-seed", type=int, default=100, help="learner seeds first-seed, first-seed + 1, ...")
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--eval-episodes", type=int, default=2000)
+    parser.add_argument("--weights", type=parse_weights, nargs="+", default=list(WEIGHTS))
+    parser.add_argument("--frictions", nargs="+", choices=sorted(FRICTIONS), default=list(FRICTIONS))
+    parser.add_argument("--configs", nargs="+", default=list(CONFIGS),
+                        help=f"learner configurations: {sorted(CONFIGS)} or a learner YAML")
+    parser.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
+    parser.add_argument("--zero-shot-seeds", type=int, default=4, help="learners per variant and configuration")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--zero-shot-out", type=Path, default=ZERO_SHOT_RESULTS)
+    args = parser.parse_args(argv)
+    if args.seeds < 2 or args.zero_shot_seeds < 2 or args.episodes < 1 or args.eval_episodes < 2:
+        print("bench_learning: --seeds and --zero-shot-seeds must be >= 2, --episodes >= 1, --eval-episodes >= 2",
+              file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    log = lambda message: print(message, flush=True)  # noqa: E731
+    configs = {}
+    try:
+        for name in args.configs:
+            configs[name] = CONFIGS[name] if name in CONFIGS else LearnerConfig.from_yaml(name).to_dict()
+            LearnerConfig.from_dict(configs[name])
+    except ConfigError as exc:
+        print(f"bench_learning: {exc}", file=sys.stderr)
+        return 2
+    common = {"episodes": args.episodes, "eval_episodes": args.eval_episodes,
+              "configs": {name: LearnerConfig.from_dict(c).to_dict() for name, c in configs.items()},
+              "bootstrap_resamples": BOOTSTRAP}
+    if "grid" in args.parts:
+        write(args.out, run_grid(args, configs, common, log), log)
+    if "zero_shot" in args.parts:
+        seeds = list(range(args.first_seed, args.first_seed + args.zero_shot_seeds))
+        start = time.perf_counter()
+        results = {**common, "seeds": seeds, "weights": [list(w) for w in ZERO_SHOT_WEIGHTS],
+                   "results": {name: zero_shot(c, seeds, args.episodes, args.eval_episodes, seed=11, log=log)
+                               for name, c in configs.items()}}
+        for name, row in results["results"].items():
+            for variant in ZERO_SHOT_VARIANTS:
+                fractions = {w: v["fraction_of_clairvoyant"] for w, v in row[variant].items()}
+                log(f"zero-shot {name:8s} {variant:18s} " + " | ".join(
+                    f"{w}: {f['mean']:.3f} (worst {f['worst']:.3f})" for w, f in fractions.items()))
+        results["wall_s"] = time.perf_counter() - start
+        write(args.zero_shot_out, results, log)
+    return 0
+
+
+def write(path: Path, results: dict[str, Any], log) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(with_machine(results), indent=1))
+    log(f"wrote {path} ({results['wall_s']:.0f} s)")
+
+
+def run_grid(args, configs: dict[str, dict], common: dict[str, Any], log) -> dict[str, Any]:
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    weights = np.repeat(np.asarray(args.weights, dtype=float), args.seeds, axis=0)  # weight-major
+    results: dict[str, Any] = {
+        **common, "seeds": seeds, "weights": [list(w) for w in args.weights],
+        "frictions": {f: FRICTIONS[f] for f in args.frictions}, "feedback_margin": FEEDBACK_MARGIN,
+        "schedule_share": SCHEDULE_SHARE,
+    }
+    start = time.perf_counter()
+    groups = []
+    for config_name, overrides in configs.items():
+        for friction in args.frictions:
+            process = process_for(friction)
+            learner = BatchedMorlNfq(LearnerConfig.from_dict(overrides), len(weights), weights,
+                                     seed=list(seeds) * len(args.weights),
+                                     normalizer=StateNormalizer.from_process_config(process))
+            groups.append(Group(config_name, friction, process, learner, weights))
+    log(f"training {len(groups)} groups of {len(weights)} learners, {args.episodes} episodes")
+    results["fit_s"] = train_lockstep(groups, args.episodes, seed=7, log=log)
+    results["train_wall_s"] = time.perf_counter() - start
+    rng = np.random.default_rng(0)
+    results["results"] = {name: {} for name in configs}
+    for friction in args.frictions:
+        oracle, space = oracle_rows(process_for(friction), args.weights)
+        for g in groups:
+            if g.friction_name == friction:
+                results["results"][g.config_name][friction] = evaluate_group(g, oracle, space, args.eval_episodes,
+                                                                             args.seeds, rng)
+    for config_name, per_friction in results["results"].items():
+        for friction, per_weight in per_friction.items():
+            for key, entry in per_weight.items():
+                f, o = entry["fraction_of_clairvoyant"], entry["fraction_of_open_loop"]
+                gain = entry["feedback_gain"]
+                log(f"{config_name:8s} {friction:11s} {key:9s} clairvoyant worst {f['worst']:.3f} mean {f['mean']:.3f} "
+                    f"[{f['ci95'][0]:.3f}, {f['ci95'][1]:.3f}] | open loop mean {o['mean']:.3f} | feedback gain "
+                    + ("-" if gain is None else f"{gain['mean']:.2f}")
+                    + f" | schedules/level {max(entry['distinct_schedules_max_over_levels'])}")
+    results["wall_s"] = time.perf_counter() - start
+    return results
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
