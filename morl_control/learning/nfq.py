@@ -148,7 +148,6 @@ class LearnerConfig:
         return [NetworkSpec(self.n_inputs(t), tuple(h), self.n_outputs) for t, h in enumerate(self.hidden_layers)]
 
     @classmethod
-    @classmethod
     def paper(cls) -> LearnerConfig:
         """The seed paper's settings (docs/decisions/learner.md): the preset the study reproduces it with."""
         return cls(**PAPER_SETTINGS)
