@@ -20,7 +20,7 @@ TINY = {
     "variants": {"off_policy": {"variant": "morl", "update": "off_policy"},
                  "on_policy": {"variant": "morl", "update": "on_policy"},
                  "baseline": {"variant": "baseline"}},
-    "learner": {"retrain_every": 10, "lbfgs": {"max_iter": 5}},
+    "learner": {"preset": "paper", "retrain_every": 10, "lbfgs": {"max_iter": 5}},
 }
 
 
