@@ -15,6 +15,7 @@ on (w_thickness 2.5 and 6.5) and are evaluated at once, as fractions of the orac
 
     nice -n 10 python bench/bench_learning.py                  # both parts, the full grid
     nice -n 10 python bench/bench_learning.py --parts grid     # the parts run as separate processes too
+    nice -n 10 python bench/bench_learning.py --parts grid --jobs 2   # one process per friction spread
     python bench/bench_learning.py --seeds 2 --episodes 200 --weights 8,2 --frictions beta_3_15 --parts grid
 
 Writes bench/results/learning.json (part ``grid``, ``--out``) and bench/results/learning_zero_shot.json
@@ -24,9 +25,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import sys
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -219,6 +222,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=f"learner configurations: {sorted(CONFIGS)} or a learner YAML")
     parser.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
     parser.add_argument("--zero-shot-seeds", type=int, default=4, help="learners per variant and configuration")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="grid: processes, one friction spread each (the spreads share no learner)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--zero-shot-out", type=Path, default=ZERO_SHOT_RESULTS)
     args = parser.parse_args(argv)
@@ -227,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     torch.set_num_threads(1)
-    log = lambda message: print(message, flush=True)  # noqa: E731
+    log = print_flush
     configs = {}
     try:
         for name in args.configs:
@@ -240,7 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               "configs": {name: LearnerConfig.from_dict(c).to_dict() for name, c in configs.items()},
               "bootstrap_resamples": BOOTSTRAP}
     if "grid" in args.parts:
-        write(args.out, run_grid(args, configs, common, log), log)
+        write(args.out, run_grid_jobs(args, configs, common, log), log)
     if "zero_shot" in args.parts:
         seeds = list(range(args.first_seed, args.first_seed + args.zero_shot_seeds))
         start = time.perf_counter()
@@ -261,6 +266,31 @@ def write(path: Path, results: dict[str, Any], log) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(with_machine(results), indent=1))
     log(f"wrote {path} ({results['wall_s']:.0f} s)")
+
+
+def run_grid_jobs(args, configs: dict[str, dict], common: dict[str, Any], log) -> dict[str, Any]:
+    """The grid, its friction spreads in up to ``--jobs`` processes, merged into one result."""
+    if args.jobs <= 1 or len(args.frictions) == 1:
+        return run_grid(args, configs, common, log)
+    start = time.perf_counter()
+    spread_args = [argparse.Namespace(**{**vars(args), "frictions": [f]}) for f in args.frictions]
+    with ProcessPoolExecutor(min(args.jobs, len(spread_args)), mp_context=multiprocessing.get_context("spawn"),
+                             initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        parts = list(pool.map(run_grid, spread_args, [configs] * len(spread_args), [common] * len(spread_args),
+                              [print_flush] * len(spread_args)))
+    merged = {**parts[0], "frictions": {f: FRICTIONS[f] for f in args.frictions}, "fit_s": {},
+              "results": {name: {} for name in configs}, "jobs": args.jobs}
+    for part in parts:
+        merged["fit_s"].update(part["fit_s"])
+        for name, per_friction in part["results"].items():
+            merged["results"][name].update(per_friction)
+    merged["train_wall_s"] = max(part["train_wall_s"] for part in parts)
+    merged["wall_s"] = time.perf_counter() - start
+    return merged
+
+
+def print_flush(message: str) -> None:
+    print(message, flush=True)
 
 
 def run_grid(args, configs: dict[str, dict], common: dict[str, Any], log) -> dict[str, Any]:
