@@ -1,19 +1,12 @@
 # Agent node parameters (ros2 run morl_control agent --ros-args --params-file config/agent.yaml).
-# Learner settings carry the names of morl_control.learning.nfq.LearnerConfig; defaults = the paper's.
+# Learner settings carry the names of morl_control.learning.nfq.LearnerConfig; those not set here take the
+# values of learner_preset: '' = the learner's defaults (config/learner.yaml), 'paper' = the seed paper's
+# settings (config/learner_paper.yaml). `agent --help` lists every one.
 /**:
   ros__parameters:
+    learner_preset: ""         # '' (the defaults) | paper
     variant: morl              # morl | baseline | relabelled | weight_conditioned
     update: off_policy         # off_policy | on_policy
-    learning_rate: 0.7         # alpha
-    epsilon0: 0.1
-    epsilon_decay: 0.001       # epsilon_i = epsilon0 * exp(-epsilon_decay * i)
-    epsilon_index: task        # i counts episodes of the current task (task) or all (global)
-    retrain_every: 50          # episodes between retrainings
-    hidden_stage_0: [5]
-    hidden_stage_1: [10, 10]
-    hidden_stage_2: [50, 50]
-    hidden_stage_3: [50, 50]
-    hidden_stage_4: [50, 50]
     w_infeed: 5.0              # initial weights (a latched morl/weights sample overrides them)
     w_thickness: 5.0
     seed: 0

@@ -19,6 +19,7 @@ CASES = [
     (["-p", "process_config_path:=/no/such/process.yaml"], "process_config_path"),
     (["-p", "no_such_setting:=1"], "unknown agent parameters ['no_such_setting']"),
     (["-p", "weights_key_file:=/no/such/key"], "key"),
+    (["-p", "learner_preset:=papers"], "learner_preset = 'papers'"),
 ]
 
 
@@ -28,6 +29,19 @@ def test_bad_setting_is_one_line_and_exit_2(spawn, tmp_path, args, needle):
     assert proc.wait(60) == 2, proc.output()
     lines = [line for line in proc.output().splitlines() if line.strip() and not line.startswith("[INFO]")]
     assert len(lines) == 1 and lines[0].startswith("agent: ") and needle in lines[0], proc.output()
+
+
+def test_the_paper_preset_sets_the_learner_and_set_parameters_still_win(spawn):
+    paper = spawn("paper", python_module_command(AGENT, "--ros-args", "-p", "learner_preset:=paper",
+                                                 "-p", "weights_discovery_s:=0.0"))
+    assert paper.wait_for_output("agent ready: learner morl/off_policy (paper preset), state row, ensemble 1", 90), \
+        paper.output()
+    assert paper.stop() == 0
+    changed = spawn("changed", python_module_command(AGENT, "--ros-args", "-p", "learner_preset:=paper",
+                                                     "-p", "ensemble:=2", "-p", "weights_discovery_s:=0.0"))
+    assert changed.wait_for_output("agent ready: learner morl/off_policy (custom), state row, ensemble 2", 90), \
+        changed.output()
+    assert changed.stop() == 0
 
 
 def test_checkpoint_of_another_learner_is_refused_listing_the_differences(spawn, tmp_path):

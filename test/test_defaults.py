@@ -63,6 +63,7 @@ def test_press_and_agent_with_no_parameters_run_the_closed_loop(tmp_path, ros_no
     assert press_status == 0, press_log[-3000:]
     assert "Traceback" not in agent_log + press_log
     assert "log none, checkpoint none" in agent_log and rate > 0
+    assert "learner morl/off_policy (defaults), state history, ensemble 3" in agent_log
     assert list(folder.iterdir()) == [], "the defaults write nothing where the user stands"
 
 
@@ -70,9 +71,9 @@ def test_every_documented_default_is_what_the_agent_declares():
     """config/agent.yaml documents the defaults for a plant cell: every key is a declared parameter."""
     import yaml
 
-    from morl_control.agent.settings import learner_parameters
+    from morl_control.agent.settings import LEARNER_PRESET_PARAMETER, learner_parameters
 
     text = (Path(__file__).resolve().parents[1] / "config" / "agent.yaml").read_text()
     documented = yaml.safe_load(text)["/**"]["ros__parameters"]
-    declared = {**learner_parameters(), **AGENT_PARAMETERS}
+    declared = {LEARNER_PRESET_PARAMETER: "", **learner_parameters(), **AGENT_PARAMETERS}
     assert set(documented) <= set(declared), sorted(set(documented) - set(declared))

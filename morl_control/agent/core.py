@@ -23,7 +23,7 @@ from morl_control.agent.episodes import EpisodeInProgress, RecentIds, applied_ac
 from morl_control.agent.logbook import DEGRADED, Logbook, describe_failure
 from morl_control.agent.resume import recover_from_log, repair_unfinished_logs_in, resume
 from morl_control.agent.retrainer import Retrainer
-from morl_control.agent.settings import AgentConfigError, AgentSettings, learner_config
+from morl_control.agent.settings import AgentConfigError, AgentSettings, learner_config, learner_setting_name
 from morl_control.agent.state_files import StateFileLock
 from morl_interfaces.facts import N_STAGES, OBSERVATION_VALUE_FIELDS, REWARD_FIELDS, level_index, same_levels
 from morl_interfaces.scalarization import WeightsError, check_weights
@@ -149,7 +149,8 @@ class AgentCore:
     def startup_summary(self) -> str:
         config = self.learner.config
         hidden = [list(h) for h in config.hidden_layers]
-        return (f"agent ready: learner {config.variant}/{config.update}, hidden {hidden}, "
+        return (f"agent ready: learner {config.variant}/{config.update} ({learner_setting_name(config)}), "
+                f"state {config.state}, ensemble {config.ensemble}, hidden {hidden}, "
                 f"retrain every {config.retrain_every}, weights {self.weights.tolist()}, "
                 f"levels {list(self.levels_kN)} kN, log {self.log.path or 'none'}, "
                 f"checkpoint {self.checkpoint or 'none'}")

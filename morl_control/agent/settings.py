@@ -62,11 +62,38 @@ class AgentConfigError(ValueError):
     """Invalid agent settings (a start-up error: one line, exit status 2)."""
 
 
-def learner_parameters() -> dict[str, tuple[Any, str]]:
-    """(default, description) of every learner parameter, read off LearnerConfig's defaults."""
-    from morl_control.learning.nfq import LearnerConfig
+LEARNER_PRESET_PARAMETER = "learner_preset"
+LEARNER_PRESET_DOC = ("where the learner parameters take their defaults: '' = the learner's defaults, 'paper' = "
+                      "the seed paper's settings (config/learner_paper.yaml); set parameters still win")
 
-    defaults = LearnerConfig()
+
+def learner_preset_defaults(preset: str):
+    """The :class:`LearnerConfig` a preset name stands for ('' = the defaults); AgentConfigError otherwise."""
+    from morl_control.learning.nfq import PRESETS, LearnerConfig
+
+    if preset == "":
+        return LearnerConfig()
+    if preset not in PRESETS:
+        raise AgentConfigError(f"parameter {LEARNER_PRESET_PARAMETER} = {preset!r}; choose '' (the defaults) or one "
+                               f"of {sorted(PRESETS)}")
+    return LearnerConfig.from_dict({"preset": preset})
+
+
+def learner_setting_name(config) -> str:
+    """'defaults', '<preset> preset' or 'custom': which named setting a LearnerConfig is, variant, update
+    and the runtime-only torch_threads aside (the start-up line names those)."""
+    from morl_control.learning.nfq import PRESETS, LearnerConfig
+
+    def essence(c) -> dict[str, Any]:
+        return {k: v for k, v in c.to_dict().items() if k not in ("variant", "update", "torch_threads")}
+
+    named = {"defaults": LearnerConfig(), **{f"{p} preset": LearnerConfig.from_dict({"preset": p}) for p in PRESETS}}
+    return next((name for name, c in named.items() if essence(c) == essence(config)), "custom")
+
+
+def learner_parameters(preset: str = "") -> dict[str, tuple[Any, str]]:
+    """(default, description) of every learner parameter, read off the preset's LearnerConfig."""
+    defaults = learner_preset_defaults(preset)
     out: dict[str, tuple[Any, str]] = {}
     for name, value in defaults.to_dict().items():
         if name == "hidden_layers":

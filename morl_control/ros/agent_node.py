@@ -27,6 +27,8 @@ from std_msgs.msg import Float64MultiArray, String
 
 from morl_control.agent.settings import (
     AGENT_PARAMETERS,
+    LEARNER_PRESET_DOC,
+    LEARNER_PRESET_PARAMETER,
     WEIGHT_PARAMETERS,
     AgentConfigError,
     AgentSettings,
@@ -53,8 +55,8 @@ from morl_interfaces.topics import (
 
 def build_parser() -> argparse.ArgumentParser:
     epilog = "ROS parameters (set with --ros-args -p name:=value or --params-file config/agent.yaml):\n"
-    epilog += "\n".join(f"  {name:<24} {desc} (default {default!r})"
-                        for name, (default, desc) in {**learner_parameters(), **AGENT_PARAMETERS}.items())
+    parameters = {LEARNER_PRESET_PARAMETER: ("", LEARNER_PRESET_DOC), **learner_parameters(), **AGENT_PARAMETERS}
+    epilog += "\n".join(f"  {name:<24} {desc} (default {default!r})" for name, (default, desc) in parameters.items())
     epilog += (f"\n  {QOS_OVERRIDE_PREFIX + '<topic>.<publisher|subscription>.<policy>':<24} QoS overrides "
                "(reliability, durability, history, depth)")
     return argparse.ArgumentParser(prog="agent", description=__doc__.split("\n\n")[0], epilog=epilog,
@@ -68,7 +70,9 @@ class AgentNode(Node):
         super().__init__(node_name, **kwargs)
         from morl_control.agent.core import AgentCore
 
-        learner_params = learner_parameters()
+        # the preset first: it sets the defaults of the learner parameters declared after it
+        self.declare_parameter(LEARNER_PRESET_PARAMETER, "", ParameterDescriptor(description=LEARNER_PRESET_DOC))
+        learner_params = learner_parameters(self.get_parameter(LEARNER_PRESET_PARAMETER).value)
         for name, (default, desc) in {**learner_params, **AGENT_PARAMETERS}.items():
             self.declare_parameter(name, default, ParameterDescriptor(description=desc))
         unknown = sorted(name for name in set(self._parameter_overrides) - set(self._parameters)
