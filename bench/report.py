@@ -54,6 +54,22 @@ def _row_where(list_key: str, match: dict[str, Any], path: str) -> Callable[[dic
     return pick
 
 
+def _worst_mean(path: str) -> Callable[[dict], Any]:
+    """A summary's worst and mean (bench_learning's per-seed summaries) as one "worst / mean" figure."""
+    def pick(data: dict) -> Any:
+        node = _get(path)(data)
+        if not isinstance(node, dict) or "worst" not in node or "mean" not in node:
+            return None
+        return f"{node['worst']:.3f} / {node['mean']:.3f}"
+
+    return pick
+
+
+LEARNING_SPREADS = {"beta_3_15": "Beta(3, 15)", "beta_1_75_5": "Beta(1.75, 5)"}
+LEARNING_WEIGHTS = ("9_1", "8_2", "5_5", "2_8")
+LEARNING_CONFIGS = {"default": "defaults", "paper": "paper preset"}
+
+
 # The figures the README's summary quotes, by results file: (label, how to read it, unit).
 HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
     "sim": [
@@ -75,6 +91,17 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
             _get("quality.variants.morl_on_policy.oracle_fraction_mean"),
             "",
         ),
+    ],
+    "learning": [
+        (
+            f"{label}, greedy H / clairvoyant oracle, worst / mean of 8 seeds, w = ({w.replace('_', ', ')}), "
+            f"friction {spread}",
+            _worst_mean(f"results.{config}.{key}.w_{w}.fraction_of_clairvoyant"),
+            "",
+        )
+        for config, label in LEARNING_CONFIGS.items()
+        for key, spread in LEARNING_SPREADS.items()
+        for w in LEARNING_WEIGHTS
     ],
     "study": [
         ("batched L-BFGS against the autograd fit, K = 32, N = 1000", _get("training_K32_N1000.speedup"), "x"),
