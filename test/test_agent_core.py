@@ -163,6 +163,13 @@ def test_silent_press_times_out_but_a_stalled_agent_says_so(tmp_path):
     assert h.core.learner.episode_count == 1
 
 
+def test_an_agent_that_is_always_late_still_times_out_a_dead_press(tmp_path):
+    h = Harness(tmp_path)
+    h.episode(0, stages=3, result=False)
+    h.tick(90.0, step=3.0)  # every timer gap exceeds half the 5 s timeout: a stall each time, sustained overload
+    assert h.core.discarded_episodes == 1 and h.logger.count("warning", "timed out: no press message") == 1
+
+
 def test_joined_late_and_gaps_are_discarded_with_a_reason(tmp_path):
     h = Harness(tmp_path)
     h.core.on_observation(h.observation(0, 2, [20000.0, 1.0, 0.1, 60.0]))

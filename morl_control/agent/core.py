@@ -43,6 +43,7 @@ MAX_AWAITING_RESULT = 4  # finished episodes kept while their result may still b
 DISCARDED_IN_CHECKPOINT = 1000
 UNLOGGED_IN_CHECKPOINT = 10_000
 STALL_FACTOR = 0.5  # a timer gap above this share of the timeout means the agent itself did not run
+TIMEOUT_TICK_S = 0.25  # the period the node calls check_timeouts with
 
 Publish = Callable[[TopicSpec, Mapping[str, float]], None]
 
@@ -371,17 +372,17 @@ class AgentCore:
     def check_timeouts(self) -> None:
         """Timer: an episode with no press message for ``episode_timeout_s`` is discarded (the press is
         silent: killed, hung or disconnected). A gap in the timer itself means this agent did not run
-        (stopped, swapped out, starved): then the waits restart and the log says that it stalled."""
+        (stopped, swapped out, starved): then the waits count only one tick of that gap, so a long stall
+        discards nothing and an agent that is always late still notices a dead press."""
         limit = self.settings.episode_timeout_s
         now = self.clock()
         gap, self.last_tick_s = now - self.last_tick_s, now
         open_records = [r for r in (self.current, *self.awaiting_result.values()) if r is not None and not r.finished]
         if gap > STALL_FACTOR * limit:
             self.logger.warning(f"the agent itself stalled for {gap:.1f} s (not scheduled: stopped, swapped out or "
-                                f"overloaded); waits for the press restart now")
+                                f"overloaded); its waits count {TIMEOUT_TICK_S} s of it")
             for record in open_records:
-                record.last_message_s = now
-            return
+                record.last_message_s = min(now, record.last_message_s + gap - TIMEOUT_TICK_S)
         for record in open_records:
             if now - record.last_message_s > limit:
                 what = "its result" if record.has_observation(N_STAGES) else f"stage {record.latest_stage + 1}"

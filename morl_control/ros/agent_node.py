@@ -68,7 +68,7 @@ class AgentNode(Node):
 
     def __init__(self, node_name: str = "agent", **kwargs: Any):
         super().__init__(node_name, **kwargs)
-        from morl_control.agent.core import AgentCore
+        from morl_control.agent.core import TIMEOUT_TICK_S, AgentCore
 
         # the preset first: it sets the defaults of the learner parameters declared after it
         self.declare_parameter(LEARNER_PRESET_PARAMETER, "", ParameterDescriptor(description=LEARNER_PRESET_DOC))
@@ -95,7 +95,7 @@ class AgentNode(Node):
         self.fatal: Exception | None = None
         self.weights_sub = self._subscribe(WEIGHTS, self._on_weights)
         self.create_subscription(String, PRESS_DESCRIPTION, self._on_description, LATCHED_PROFILE)
-        self.create_timer(0.25, self.core.check_timeouts)
+        self.create_timer(TIMEOUT_TICK_S, self.core.check_timeouts)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.core.publish_status()  # latched: a press that starts later continues after our episodes
         self.get_logger().info(f"{self.core.startup_summary()}; {discovery_summary()}")
