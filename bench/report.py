@@ -78,9 +78,11 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
         ("full enumeration, 7^5 schedules x 10 friction levels", _get("full_enumeration_s"), "s"),
     ],
     "learner": [
-        ("retraining the 5 networks, |D| = 250 episodes (median)", _get("retrain_time.250.median_s"), "s"),
-        ("retraining the 5 networks, |D| = 1000 episodes (median)", _get("retrain_time.1000.median_s"), "s"),
-        ("retraining the 5 networks, |D| = 4000 episodes (median)", _get("retrain_time.4000.median_s"), "s"),
+        *(
+            (f"retraining the 5 networks, {label}, |D| = {n} episodes (median)", _get(f"{key}.{n}.median_s"), "s")
+            for key, label in (("retrain_time", "defaults"), ("retrain_time_paper", "paper preset"))
+            for n in (250, 1000, 4000)
+        ),
         (
             "off-policy greedy H after 1000 episodes / clairvoyant oracle, w = (5, 5)",
             _get("quality.variants.morl_off_policy.oracle_fraction_mean"),
