@@ -538,6 +538,8 @@ def table_markdown(results: dict[str, Any]) -> str:
     lines += ["", "Clairvoyant oracle E_mu[max H]: "
               + ", ".join(f"({w[0]:g}, {w[1]:g}) {oracle[weight_key(w)]['clairvoyant']:.3f}"
                           for w in results["weights"]) + "."]
+    if results.get("note"):
+        lines.append(f"Run: {results['note']}")
     gpi = results["algorithms"].get("gpi_ls")
     if gpi:
         extra = [r.get("extra_eval_env_steps", 0) for r in gpi["runs"]]
@@ -611,6 +613,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--report-dir", type=Path, default=REPORT_DIR, help="table.md and figure.png")
     parser.add_argument("--report-only", action="store_true", help="rewrite the table and figure from --out")
+    parser.add_argument("--note", default="", help="a line on how this run was made, kept in the JSON and the table")
     parser.add_argument("--merge", action="store_true",
                         help="keep the other algorithms already in --out (same episodes, seeds, weights, evaluation)")
     args = parser.parse_args(argv)
@@ -644,8 +647,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "observation": "env observation scaled: (x - low) / (high - low) by the process config's observation "
                        "ranges (BHF over 0..140 kN), stage / 5; float32",
         "fraction_of": "the clairvoyant oracle E_mu[max_schedule H(R, w)] (sim_node.solution_space.oracle_table)",
+        "defaults": {"seeds": 3, "episodes": 1000, "eval_episodes": 2000, "weights": [list(w) for w in WEIGHTS]},
         "versions": versions(), "oracle": oracle, "algorithms": {},
     }
+    if args.note:
+        results["note"] = args.note
     if args.merge and args.out.exists() and not same_budget(json.loads(args.out.read_text()), results):
         print(f"bench_peers: --merge: {args.out} has other {', '.join(BUDGET_KEYS)}", file=sys.stderr)
         return 2
