@@ -1,9 +1,9 @@
 """Live system over DDS: decision latency (observation received -> command published) p50/p99 with
 and without a retrain running, episodes per second end to end, MCAP bytes per episode.
 
-Press and agent run as separate processes (config/agent.yaml: the learner's defaults, retrain every 50 episodes). Both retrain
-modes (``retrain_mode`` process and thread) are measured in one run, alternating, BENCH_ROS_ROUNDS
-rounds each, so they see the same machine state. Writes bench/results/ros_latency.json.
+Press and agent run as separate processes (config/agent.yaml: the learner's defaults, retrain every
+50 episodes). Both retrain modes (``retrain_mode`` process and thread) are measured in one run,
+alternating, BENCH_ROS_ROUNDS rounds each, so they see the same machine state. Writes bench/results/ros_latency.json.
 """
 from __future__ import annotations
 
