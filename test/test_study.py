@@ -203,6 +203,20 @@ def test_rerun_with_a_different_config_is_refused(tiny_run, tmp_path):
         study.run_study(tiny(episodes_per_task=30, bin_size=10), run_dir, show_progress=False)
 
 
+
+def test_rerun_after_the_process_file_changed_is_refused(tmp_path):
+    """A study names its process config by path; the run directory keeps what the file held, so a
+    recalibrated file cannot mix two models in one run."""
+    process = tmp_path / "process.yaml"
+    process.write_text("calibration: {bending_factor: 2.0}\n")
+    config = StudyConfig.from_dict({**yaml.safe_load(yaml.safe_dump(TINY)), "process": str(process)})
+    run_dir = study.prepare_run_directory(config, tmp_path / "run")
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["process"]["calibration"]["bending_factor"] == 2.0
+    study.prepare_run_directory(config, run_dir)  # the same content: resumes
+    process.write_text("calibration: {bending_factor: 2.5}\n")
+    with pytest.raises(StudyError, match="process.calibration.bending_factor"):
+        study.prepare_run_directory(config, run_dir)
+
 def test_batched_and_one_by_one_learners_give_the_same_records(tiny_run, tmp_path):
     config = tiny(batch_size=1)
     data = config.to_dict()

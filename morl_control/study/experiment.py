@@ -270,11 +270,16 @@ class StudyConfig:
         return self.tasks_for(variant) * self.episodes_per_task
 
     def result_dict(self) -> dict[str, Any]:
-        """The config less the keys that do not change any result."""
-        data = self.to_dict()
+        """The config less the keys that do not change any result, with the process config resolved (a
+        process file whose content changes changes the results)."""
+        data = self.resolved_dict()
         for key in EXECUTION_KEYS:
             data["study"].pop(key, None)
         return data
+
+    def resolved_dict(self) -> dict[str, Any]:
+        """`to_dict` with the process config as the full mapping it resolves to."""
+        return {**self.to_dict(), "process": self.process_config().to_dict()}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -563,7 +568,7 @@ def prepare_run_directory(config: StudyConfig, run_dir: str | Path) -> Path:
             raise StudyError(f"{run_dir} holds a run of a different config (differs in {differing}); "
                              f"use another --run-dir to start a new run")
     tmp = config_path.with_suffix(".tmp")
-    tmp.write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+    tmp.write_text(yaml.safe_dump(config.resolved_dict(), sort_keys=False))
     os.replace(tmp, config_path)
     sequences = task_sequences(config)
     (run_dir / "sequences.json").write_text(json.dumps(
