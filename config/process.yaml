@@ -1,8 +1,9 @@
 # Default process configuration of the simulated press (sim_node.process.ProcessConfig.from_yaml).
 # Sections mirror the dataclasses; every key is optional (defaults as here), unknown keys are errors.
 # Values of the reference process (docs/process.md) except `calibration` (the reduced model's empirical
-# coefficients, fitted to the reference magnitudes; an FE calibration refits them without code changes)
-# and `numerics` (discretisation). Units: mm, kN for BHF, N for forces, MPa for stresses.
+# coefficients, fitted to the CalculiX reference: data/fe/cax8_deck2/calibrated.yaml to 6 digits, see
+# docs/fem.md; config/process_handfit.yaml keeps the hand fit) and `numerics` (discretisation).
+# Units: mm, kN for BHF, N for forces, MPa for stresses.
 geometry: {blank_radius_mm: 40.0, sheet_thickness_mm: 2.5, punch_radius_mm: 20.0,
   punch_edge_radius_mm: 6.0, die_opening_radius_mm: 22.5, die_edge_radius_mm: 6.0}
 
@@ -30,13 +31,13 @@ observation_ranges:
   bh_offset_mm: [0.0, 0.25]
   bhf_applied_kN: [0.0, 140.0]
 
-calibration: {flange_resistance_factor: 1.1, bending_factor: 1.0, bending_under_tension_factor: 0.388,
-  contact_support_MPa: 800.0, punch_arc_load_transfer_per_rad: 0.35, thickening_suppression_kN: 50.0,
-  stroke_offset_mm: 0.0, depth_factor: 0.89, holder_lift_factor: 1.0, flange_thickening_factor: 1.0,
-  hinge_bending_factor: 0.0, flange_tilt_mm: 0.0, flange_tilt_bhf_kN: 20.0,
-  flange_tilt_stroke_mm: 2.0, holder_seating_mm: 0.0, holder_lift_memory: 0.0,
-  holder_lift_pressure_exponent: 0.0,
-  holder_lift_suppression_kN: 50.0,
-  holder_lift_suppression_exponent: 1.0, die_bending_onset_deg: 0.0}
+calibration: {flange_resistance_factor: 0.760266, bending_factor: 2.50886,
+  bending_under_tension_factor: 0.490464, contact_support_MPa: 1883.72,
+  punch_arc_load_transfer_per_rad: 0.000336738, thickening_suppression_kN: 15.2327,
+  stroke_offset_mm: 1.21316, depth_factor: 0.955046, holder_lift_factor: 0.366442,
+  flange_thickening_factor: 3.99337, hinge_bending_factor: 1.87419, flange_tilt_mm: 0.999999,
+  flange_tilt_bhf_kN: 8.29239, flange_tilt_stroke_mm: 4.74027, holder_seating_mm: 0.00141159,
+  holder_lift_memory: 0.353363, holder_lift_pressure_exponent: 0.3414, holder_lift_suppression_kN: 1999.58,
+  holder_lift_suppression_exponent: 9.52435, die_bending_onset_deg: 44.5597}
 
 numerics: {substep_mm: 0.5, punch_radius_elements: 16, wall_elements: 5}

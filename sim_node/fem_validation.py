@@ -67,7 +67,8 @@ def plan_runs(n_random: int = 39, seed: int = 0) -> list[PlannedRun]:
 DECISION_FRICTIONS = (0.014, 0.028, 0.042, 0.056)
 FAILURE_FRICTIONS = (0.07, 0.084, 0.098, 0.112)
 DECISION_WEIGHTS = ((5.0, 5.0), (2.0, 8.0), (8.0, 2.0))
-# The runs a calibration may fit; the others (a planning model's choices) are held out to judge it.
+# The runs any calibration may fit. The others (a planning model's choices) are held out to judge the
+# model that planned them; a later fit may take them in (--fit-kinds) and is judged by its own choices.
 FIT_KINDS = ("constant", "random", "mesh_check")
 
 
@@ -321,8 +322,9 @@ def main_dataset(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--plan", choices=("reference", "decisions"), default="reference",
                         help="reference: constants, mesh check and random schedules (plan_runs); decisions: the "
                              "runs that test a fast model's choices (plan_decision_runs)")
-    parser.add_argument("--plan-process", default="config/process_calibrated.yaml",
-                        help="process config of the fast model whose choices --plan decisions tests")
+    parser.add_argument("--plan-process", default="config/process.yaml",
+                        help="process config of the fast model whose choices --plan decisions tests "
+                             "(default config/process.yaml, the default model)")
     args = parser.parse_args(argv)
     try:
         config = fem.FemConfig.from_yaml(args.config) if args.config else fem.FemConfig()
@@ -705,7 +707,8 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
                     "cost_before": float(0.5 * np.sum(residuals(start) ** 2)), "cost_after": float(fit.cost),
                     "nfev": int(sum(f.nfev for f in fits)) + global_nfev, "starts": n_starts,
                     "global_iterations": global_iterations,
-                    "costs_per_start": [float(f.cost) for f in fits], "runs_used": len(good)}
+                    "costs_per_start": [float(f.cost) for f in fits], "runs_used": len(good),
+                    "fitted_runs": [str(r["run_id"]) for r in good]}
 
 
 def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_calibrate: bool = False,
@@ -778,6 +781,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                 f"{fe_config.fingerprint()}) by morl-fe-validate --calibrate:\n# {info['runs_used']} runs of kinds "
                 f"{list(fit_kinds)} (held out: {hold_out or 'none'}), cost {info['cost_before']:.4g} -> "
                 f"{info['cost_after']:.4g}. Report: {out}/validation.md\n"
+                f"# Fitted runs: {' '.join(info['fitted_runs'])}\n"
                 + yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
     for label, config in configs.items():
         if not usable:
@@ -883,8 +887,8 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", default="data/fe/validation", help="report directory")
     parser.add_argument("--process-config", default=None, help="fast-model config YAML to start from")
     parser.add_argument("--calibrate", action="store_true", help="fit the fast model's calibration coefficients")
-    parser.add_argument("--calibrated-out", default="config/process_calibrated.yaml",
-                        help="where --calibrate writes the fitted config")
+    parser.add_argument("--calibrated-out", default=None,
+                        help="where --calibrate writes the fitted config (default DATA/calibrated.yaml)")
     parser.add_argument("--fit-kinds", default="constant,random",
                         help="run kinds the calibration fits (comma-separated); the others are its held-out test")
     parser.add_argument("--starts", type=int, default=4, help="calibration: local fits from this many starts")
@@ -905,7 +909,8 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
         fit_from = ProcessConfig.from_yaml(args.fit_from) if args.fit_from else None
         if fit_from is not None and not args.calibrate:
             raise ValueError("--fit-from starts a calibration: give --calibrate too")
-        report = validate(args.data, args.out, config, args.calibrate, args.calibrated_out if args.calibrate else None,
+        calibrated_out = (args.calibrated_out or str(Path(args.data) / "calibrated.yaml")) if args.calibrate else None
+        report = validate(args.data, args.out, config, args.calibrate, calibrated_out,
                           n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k),
                           global_iterations=args.global_iterations, calibrated_config=calibrated,
                           start_config=fit_from, hold_out=args.hold_out)

@@ -176,26 +176,26 @@ class CalibrationConfig:
       mean thickness, whose suppression is thickening_suppression_kN). Observation only.
     """
 
-    flange_resistance_factor: float = 1.1
-    bending_factor: float = 1.0
-    bending_under_tension_factor: float = 0.388
-    contact_support_MPa: float = 800.0
-    punch_arc_load_transfer_per_rad: float = 0.35
-    thickening_suppression_kN: float = 50.0
-    stroke_offset_mm: float = 0.0
-    depth_factor: float = 0.89
-    holder_lift_factor: float = 1.0
-    flange_thickening_factor: float = 1.0
-    hinge_bending_factor: float = 0.0
-    flange_tilt_mm: float = 0.0
-    flange_tilt_bhf_kN: float = 20.0
-    flange_tilt_stroke_mm: float = 2.0
-    holder_seating_mm: float = 0.0
-    holder_lift_memory: float = 0.0
-    holder_lift_pressure_exponent: float = 0.0
-    holder_lift_suppression_kN: float = 50.0
-    holder_lift_suppression_exponent: float = 1.0
-    die_bending_onset_deg: float = 0.0
+    flange_resistance_factor: float = 0.760266
+    bending_factor: float = 2.50886
+    bending_under_tension_factor: float = 0.490464
+    contact_support_MPa: float = 1883.72
+    punch_arc_load_transfer_per_rad: float = 0.000336738
+    thickening_suppression_kN: float = 15.2327
+    stroke_offset_mm: float = 1.21316
+    depth_factor: float = 0.955046
+    holder_lift_factor: float = 0.366442
+    flange_thickening_factor: float = 3.99337
+    hinge_bending_factor: float = 1.87419
+    flange_tilt_mm: float = 0.999999
+    flange_tilt_bhf_kN: float = 8.29239
+    flange_tilt_stroke_mm: float = 4.74027
+    holder_seating_mm: float = 0.00141159
+    holder_lift_memory: float = 0.353363
+    holder_lift_pressure_exponent: float = 0.3414
+    holder_lift_suppression_kN: float = 1999.58
+    holder_lift_suppression_exponent: float = 9.52435
+    die_bending_onset_deg: float = 44.5597
 
 
 @dataclass(frozen=True)

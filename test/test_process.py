@@ -30,6 +30,14 @@ LEVELS = ProcessConfig().friction_levels
 CONSTANT = np.repeat(np.arange(N_ACTIONS)[:, None], N_STAGES, axis=1)
 
 
+def hand_fit(calibration: dict | None = None) -> ProcessConfig:
+    """The hand-fit model (config/process_handfit.yaml, its observation-only terms off) with `calibration`
+    overrides: the mechanism tests switch one term on from there and compare."""
+    data = ProcessConfig.from_yaml(REPO / "config" / "process_handfit.yaml").to_dict()
+    data["calibration"].update(calibration or {})
+    return ProcessConfig.from_dict(data)
+
+
 @pytest.fixture(scope="module")
 def constant_runs() -> dict[float, dict]:
     """All seven constant schedules at every friction level (noise-free)."""
@@ -50,6 +58,19 @@ def test_yaml_defaults_match_builtin_and_round_trip(tmp_path: Path) -> None:
     assert ProcessConfig.from_dict(cfg.to_dict()) == cfg
     assert cfg.calibration.bending_factor == 0.8 and cfg.schedule.prestage_bhf_kN == 5.0
 
+
+
+def test_the_default_is_the_fit_to_the_fe_reference_and_the_hand_fit_stays_available() -> None:
+    """The default coefficients are the committed CalculiX fit (to 6 significant digits); the hand fit
+    is a named config that differs from the default only in `calibration`."""
+    fit = ProcessConfig.from_yaml(REPO / "data" / "fe" / "cax8_deck2" / "calibrated.yaml").calibration
+    default = ProcessConfig().calibration
+    for name, value in fit.__dict__.items():
+        assert getattr(default, name) == pytest.approx(value, rel=1e-5, abs=1e-9), name
+    hand = ProcessConfig.from_yaml(REPO / "config" / "process_handfit.yaml")
+    assert hand.calibration != default
+    assert {k: v for k, v in hand.to_dict().items() if k != "calibration"} == \
+        {k: v for k, v in ProcessConfig().to_dict().items() if k != "calibration"}
 
 @pytest.mark.parametrize("data, key", [
     ({"geometry": {"blank_radius": 40}}, "geometry.blank_radius"),
@@ -211,7 +232,10 @@ def test_more_friction_more_force_less_draw_in(constant_runs: dict) -> None:
         force = np.array([r["observations"][a, 1:, 0] for r in rows])[ok]
         draw_in = np.array([r["rim_draw_in_mm"][a] for r in rows])[ok]
         assert np.all(np.diff(force, axis=0) > 0), f"force not rising with friction at action {a}"
-        assert np.all(np.diff(draw_in) < 0), f"draw-in not falling with friction at action {a}"
+        # the FE's draw-in falls with friction at every BHF; steps below its mesh uncertainty (0.14 %)
+        # do not order two levels (under a light holder the punch friction nearly cancels the holder's)
+        assert draw_in[-1] < draw_in[0], f"draw-in not falling with friction at action {a}"
+        assert np.all(np.diff(draw_in) < 0.0014 * draw_in[:-1]), f"draw-in rising with friction at action {a}"
 
 
 def test_punch_force_rises_with_stroke_to_a_mid_stroke_peak(random_runs: dict) -> None:
@@ -222,17 +246,32 @@ def test_punch_force_rises_with_stroke_to_a_mid_stroke_peak(random_runs: dict) -
     assert np.all(force[:, 0] < 0.3 * force.max(axis=1))  # the cup wall forms first
 
 
-def test_magnitudes_match_the_reference_process(constant_runs: dict, random_runs: dict) -> None:
+def test_magnitudes_stay_in_the_reference_process_bands(random_runs: dict) -> None:
     ok = ~random_runs["failed"]
     assert ok.mean() > 0.95
     peak = random_runs["peak_punch_force_N"][ok] / 1e3
-    assert 100 <= peak.min() and peak.max() <= 145
+    assert 100 <= peak.min() and peak.max() <= ProcessConfig().tearing_load_N / 1e3
     d, t = random_runs["rim_draw_in_mm"][ok], random_runs["min_thickness_mm"][ok]
-    assert 9.0 <= d.min() and d.max() <= 11.0
+    assert 9.0 <= d.min() and d.max() <= 11.2
     assert 1.85 <= t.min() and t.max() <= 2.13
     lift = random_runs["observations"][ok, 1:, 2]
-    assert lift.max() > 0.1 and lift.max() < 0.5 and lift.min() >= 0
+    assert lift.max() > 0.1 and lift.max() < 1.0 and lift.min() >= -0.01
 
+
+def test_the_default_matches_the_calculix_runs_it_is_fitted_to() -> None:
+    """On the intact parts of data/fe/cax8_deck2 (docs/fem.md) the default model's stage-end punch force
+    is within 12 %, rim draw-in within 3 %, the thinnest wall within 5 %, the rewards 1 point on average."""
+    from sim_node.fem_validation import _array, fast_model_results, load_runs, solved
+
+    rows = [r for r in load_runs(REPO / "data" / "fe" / "cax8_deck2") if solved(r) and not r["failed"]]
+    assert len(rows) >= 10
+    fast = fast_model_results(rows)
+    assert np.abs(fast["punch_force_N"] / _array(rows, "punch_force_N") - 1).max() < 0.12
+    assert np.abs(fast["rim_draw_in_mm"] / _array(rows, "rim_draw_in_mm") - 1).max() < 0.03
+    assert np.abs(fast["min_thickness_mm"] / _array(rows, "min_thickness_mm") - 1).max() < 0.05
+    errors = [abs(fast[name][i] - row[name]) for i, row in enumerate(rows)
+              for name in ("reward_infeed", "reward_thickness")]
+    assert np.mean(errors) < 1.0
 
 def test_tearing_is_flagged_with_zero_reward_and_force_below_the_wall_strength(constant_runs: dict) -> None:
     cfg = ProcessConfig()
@@ -241,7 +280,8 @@ def test_tearing_is_flagged_with_zero_reward_and_force_below_the_wall_strength(c
     strength = 2 * math.pi * r_wall * g.sheet_thickness_mm * 529.0  # Considere Rm of the flow curve
     failed_any = False
     for mu, r in constant_runs.items():
-        assert np.all(r["peak_punch_force_N"] < strength)
+        assert np.all(r["peak_punch_force_N"][~r["failed"]] <= strength)
+        assert np.all(r["peak_punch_force_N"] < 1.05 * strength)  # a torn part: a sub-step past it at most
         failed = r["failed"]
         np.testing.assert_array_equal(r["rewards"][failed], 0.0)
         failed_any |= bool(failed.any())
@@ -294,18 +334,19 @@ def test_observations_stay_in_their_configured_ranges(random_runs: dict) -> None
     for j, name in enumerate(OBSERVATION_FIELDS):
         span = ranges[j, 1] - ranges[j, 0]
         assert obs[..., j].min() >= ranges[j, 0] - 0.05 * span, name
-        assert obs[..., j].max() <= ranges[j, 1] + 0.15 * span, name
+        # the ranges are the paper's normalisation (docs/process.md); the FE reference's forces reach 1.12 x
+        # and its holder offsets 3.8 x theirs, so a normalised observation need only stay of order one
+        assert obs[..., j].max() <= ranges[j, 0] + 4.0 * span, name
 
 
 def test_observation_only_terms_change_observations_but_not_the_part() -> None:
     """The hinge load and the flange tilt move the punch force and the holder offset a sensor reads,
     never the drawn part: draw-in, thickness and rewards stay those of the membrane model."""
-    plain = simulate_schedules(CONSTANT, 0.028)
-    hinge = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict({"calibration": {"hinge_bending_factor": 1.0}}))
-    tilt = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict(
-        {"calibration": {"flange_tilt_mm": 0.2, "flange_tilt_bhf_kN": 10.0}}))
-    rim = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict(
-        {"calibration": {"holder_lift_suppression_kN": 500.0, "holder_lift_suppression_exponent": 10.0}}))
+    plain = simulate_schedules(CONSTANT, 0.028, hand_fit())
+    hinge = simulate_schedules(CONSTANT, 0.028, hand_fit({"hinge_bending_factor": 1.0}))
+    tilt = simulate_schedules(CONSTANT, 0.028, hand_fit({"flange_tilt_mm": 0.2, "flange_tilt_bhf_kN": 10.0}))
+    rim = simulate_schedules(CONSTANT, 0.028, hand_fit({"holder_lift_suppression_kN": 500.0,
+                                                        "holder_lift_suppression_exponent": 10.0}))
     for other in (hinge, tilt, rim):
         for key in ("rewards", "rim_draw_in_mm", "min_thickness_mm", "failed"):
             np.testing.assert_array_equal(other[key], plain[key])
@@ -325,18 +366,17 @@ def test_observation_only_terms_change_observations_but_not_the_part() -> None:
 
 
 def test_flange_tilt_forms_early_under_a_light_holder_and_a_firm_one_flattens_it() -> None:
-    cfg = ProcessConfig.from_dict({"calibration": {"flange_tilt_mm": 0.5, "flange_tilt_bhf_kN": 10.0,
-                                                   "flange_tilt_stroke_mm": 2.0}})
+    cfg = hand_fit({"flange_tilt_mm": 0.5, "flange_tilt_bhf_kN": 10.0, "flange_tilt_stroke_mm": 2.0})
     schedules = np.array([[0, 0, 0, 0, 0], [6, 0, 0, 0, 0], [0, 6, 6, 6, 6]])
     tilted = simulate_schedules(schedules, 0.028, cfg)["observations"][:, 1:, 2]
-    plain = simulate_schedules(schedules, 0.028)["observations"][:, 1:, 2]
+    plain = simulate_schedules(schedules, 0.028, hand_fit())["observations"][:, 1:, 2]
     tilt = tilted - plain
     cap_20kN, cap_prestage = 0.5 * math.exp(-2.0), 0.5 * math.exp(-1.0)  # the BHF ramps up from 10 kN in stage 1
     assert 0.5 * cap_20kN < tilt[0, 0] < cap_prestage  # most of it forms in the first 2 mm
     assert tilt[1, 1] < 0.5 * tilt[0, 1]  # held flat while it would form: little tilt later
     assert tilt[2, 0] > 0.05 and tilt[2, 2] <= 0.5 * math.exp(-14.0) + 1e-12  # a firm holder flattens a formed tilt
-    seated = simulate_schedules(CONSTANT, 0.028, ProcessConfig.from_dict({"calibration": {"holder_seating_mm": 0.002}}))
-    unseated = simulate_schedules(CONSTANT, 0.028)
+    seated = simulate_schedules(CONSTANT, 0.028, hand_fit({"holder_seating_mm": 0.002}))
+    unseated = simulate_schedules(CONSTANT, 0.028, hand_fit())
     np.testing.assert_allclose(seated["observations"][:, 1:, 2] - unseated["observations"][:, 1:, 2],
                                np.broadcast_to(-0.002 * ProcessConfig().bhf_levels_kN[:, None] / 100,
                                                (N_ACTIONS, N_STAGES)),
@@ -347,9 +387,8 @@ def test_plastic_rim_thickening_outlasts_a_firmer_holder() -> None:
     """With holder_lift_memory the rim keeps the thickening it gained under a light holder when the BHF
     rises, and a holder lightened late lifts less than one light from the start; constant BHF: no change."""
     schedules = np.array([[0, 0, 0, 0, 0], [6, 6, 6, 6, 6], [0, 0, 6, 6, 6], [6, 6, 0, 0, 0]])
-    elastic = simulate_schedules(schedules, 0.028)["observations"][:, 1:, 2]
-    plastic = simulate_schedules(schedules, 0.028, ProcessConfig.from_dict(
-        {"calibration": {"holder_lift_memory": 1.0}}))["observations"][:, 1:, 2]
+    elastic = simulate_schedules(schedules, 0.028, hand_fit())["observations"][:, 1:, 2]
+    plastic = simulate_schedules(schedules, 0.028, hand_fit({"holder_lift_memory": 1.0}))["observations"][:, 1:, 2]
     np.testing.assert_allclose(plastic[:2], elastic[:2], rtol=1e-3, atol=1e-5)  # (the stage-1 ramp from 10 kN)
     assert np.all(plastic[2, 2:] > elastic[2, 2:] + 0.01)  # light then firm: the early thickening stays
     assert np.all(plastic[3, 2:] < plastic[0, 2:] - 0.01)  # firm then light: less than light all along
@@ -370,9 +409,9 @@ def test_a_narrowing_flange_under_pressure_lifts_the_holder_less_late_in_the_str
 def test_gradual_die_bending_lets_the_flange_move_in_the_first_stage() -> None:
     """With Siebel's bending term from the first mm the wall alone stretches at 2 mm (the mean infeed is
     negative: material moves out along the stretched profile); a gradual onset draws the flange in."""
-    plain = simulate_schedules(CONSTANT, 0.028)
+    plain = simulate_schedules(CONSTANT, 0.028, hand_fit())
     onset = simulate_schedules(CONSTANT, 0.028,
-                               ProcessConfig.from_dict({"calibration": {"die_bending_onset_deg": 30.0}}))
+                               hand_fit({"die_bending_onset_deg": 30.0}))
     assert np.all(plain["observations"][:, 1, 1] < 0) and np.all(onset["observations"][:, 1, 1] > 0)
     assert np.all(onset["observations"][:, 1, 0] < plain["observations"][:, 1, 0])  # less tension at 2 mm
     # the flange starts earlier, the stroke's end barely moves (its bending is in full force by then)

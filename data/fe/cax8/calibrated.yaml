@@ -2,8 +2,9 @@
 #   morl-fe-validate --data data/fe/cax8 --calibrate --fit-kinds constant,random --hold-out 'random0[2-3]' \
 #     --global-iterations 60 --fit-from <the previous fit>
 # on 40 runs (the 20 solved constants and random000-random019; random020-random038 held out), cost
-# 1.993 -> 1.857. A refit starts here (--fit-from config/process_calibrated.yaml), so the search begins at
-# the last fit when the model gains a coefficient. Report: data/fe/cax8/validation/validation.md
+# 1.993 -> 1.857. The deck of data/fe/cax8 lets the wall into the punch (docs/fem.md), so this fit
+# describes that deck; the default (config/process.yaml) is fitted to data/fe/cax8_deck2.
+# Report: data/fe/cax8/validation/validation.md
 calibration:
   flange_resistance_factor: 0.8791014829253435
   bending_factor: 2.2600771814806384
