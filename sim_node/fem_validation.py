@@ -642,10 +642,11 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
     Residuals: relative errors of every observable at every stage, of rim draw-in and minimum
     thickness (of the parts the FE keeps intact), reward-term errors in points / 10, and with
     `decisions` the decision terms (`decision_residuals`: H per weight, the ranking of H per friction
-    and weight, the failure verdict); each group scaled by its weight (`CALIBRATION_WEIGHTS`) over the
-    square root of its length per run.
+    and weight, the failure verdict); each group scaled by its weight (`CALIBRATION_WEIGHTS`, with
+    `weights` overriding some by name) over the square root of its length per run.
     """
-    weights = {**CALIBRATION_WEIGHTS, **(weights or {})}
+    changed = dict(weights or {})
+    weights = {**CALIBRATION_WEIGHTS, **changed}
     from scipy.optimize import least_squares
 
     from sim_node.process import ProcessConfig
@@ -708,7 +709,7 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
                     "nfev": int(sum(f.nfev for f in fits)) + global_nfev, "starts": n_starts,
                     "global_iterations": global_iterations,
                     "costs_per_start": [float(f.cost) for f in fits], "runs_used": len(good),
-                    "fitted_runs": [str(r["run_id"]) for r in good]}
+                    "fitted_runs": [str(r["run_id"]) for r in good], "weights": changed}
 
 
 def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_calibrate: bool = False,
@@ -716,7 +717,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
              max_nfev: int = 200, n_starts: int = 4,
              fit_kinds: Sequence[str] = ("constant", "random"), global_iterations: int = 40,
              calibrated_config=None, start_config=None, hold_out: str | None = None,
-             floors: dict[str, float] | None = None) -> dict[str, Any]:
+             floors: dict[str, float] | None = None, weights: dict[str, float] | None = None) -> dict[str, Any]:
     """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`.
 
     Relative errors are reported with the floors (`RELATIVE_ERROR_FLOORS`, updated by `floors`) and
@@ -767,7 +768,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
             raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} outside hold_out {hold_out!r} "
                                "to calibrate on")
         fitted, info = calibrate(fit_rows, process_config, max_nfev=max_nfev, n_starts=n_starts,
-                                 global_iterations=global_iterations, start_config=start_config)
+                                 global_iterations=global_iterations, start_config=start_config, weights=weights)
         info["fit_kinds"], info["hold_out"] = list(fit_kinds), hold_out
         configs["after"] = fitted
         report["calibration"] = info
@@ -782,6 +783,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                 f"{list(fit_kinds)} (held out: {hold_out or 'none'}), cost {info['cost_before']:.4g} -> "
                 f"{info['cost_after']:.4g}. Report: {out}/validation.md\n"
                 f"# Fitted runs: {' '.join(info['fitted_runs'])}\n"
+                + (f"# Residual weights changed: {info['weights']}\n" if info["weights"] else "")
                 + yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
     for label, config in configs.items():
         if not usable:
@@ -880,6 +882,24 @@ def _markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def parse_weights(items: Sequence[str]) -> dict[str, float]:
+    """`GROUP=VALUE` items as residual-group weights; ValueError naming a bad one."""
+    weights = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in CALIBRATION_WEIGHTS:
+            raise ValueError(f"--weight {item!r}: expected GROUP=VALUE with GROUP one of "
+                             f"{', '.join(CALIBRATION_WEIGHTS)}")
+        try:
+            weight = float(value)
+        except ValueError:
+            weight = math.nan
+        if not (math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"--weight {item!r}: the weight must be a finite number >= 0")
+        weights[name] = weight
+    return weights
+
+
 def main_validate(argv: Sequence[str] | None = None) -> int:
     """CLI `morl-fe-validate`: compare (and optionally calibrate) the fast model against the FE dataset."""
     parser = argparse.ArgumentParser(description="validate the fast model against the FE dataset")
@@ -900,6 +920,8 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
                         help="calibration: start from this process config's coefficients (e.g. the last fit)")
     parser.add_argument("--global-iterations", type=int, default=40,
                         help="calibration: generations of the global search before the local fits (0 = none)")
+    parser.add_argument("--weight", action="append", default=[], metavar="GROUP=VALUE",
+                        help="calibration: weight of one residual group (CALIBRATION_WEIGHTS); repeatable")
     args = parser.parse_args(argv)
     try:
         from sim_node.process import ProcessConfig
@@ -909,11 +931,14 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
         fit_from = ProcessConfig.from_yaml(args.fit_from) if args.fit_from else None
         if fit_from is not None and not args.calibrate:
             raise ValueError("--fit-from starts a calibration: give --calibrate too")
+        weights = parse_weights(args.weight)
+        if weights and not args.calibrate:
+            raise ValueError("--weight sets a calibration: give --calibrate too")
         calibrated_out = (args.calibrated_out or str(Path(args.data) / "calibrated.yaml")) if args.calibrate else None
         report = validate(args.data, args.out, config, args.calibrate, calibrated_out,
                           n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k),
                           global_iterations=args.global_iterations, calibrated_config=calibrated,
-                          start_config=fit_from, hold_out=args.hold_out)
+                          start_config=fit_from, hold_out=args.hold_out, weights=weights or None)
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-validate: {exc}", file=sys.stderr)
         return 2

@@ -819,6 +819,8 @@ def test_validate_writes_report_and_calibration_lowers_the_error(tmp_path):
     assert before == pytest.approx(1 - 1 / 1.1, rel=1e-6)
     assert report["calibration"]["cost_after"] <= report["calibration"]["cost_before"]
     fitted = ProcessConfig.from_yaml(tmp_path / "calibrated.yaml")  # readable by the fast model
+    fitted_ids = " ".join(r["run_id"] for r in rows if r["kind"] == "constant")
+    assert f"# Fitted runs: {fitted_ids}\n" in (tmp_path / "calibrated.yaml").read_text()
     assert fitted.calibration.flange_resistance_factor == pytest.approx(
         report["calibration"]["coefficients"]["flange_resistance_factor"])
     # Reported later without refitting: the same errors for the calibrated model.
@@ -857,6 +859,27 @@ def test_a_refit_starts_from_the_last_calibration(tmp_path, capsys):
     assert fv.main_validate(["--data", str(tmp_path / "fe"), "--out", str(tmp_path / "out"),
                              "--fit-from", str(last_path)]) == 2
     assert "--calibrate" in capsys.readouterr().err
+
+
+def test_residual_weights_are_set_by_name_and_bad_ones_are_refused(tmp_path, capsys):
+    rows = _synthetic_rows()
+    for r in rows:  # only the punch force is off
+        for k in range(1, 6):
+            r[f"punch_force_N_{k}"] *= 1.1
+    quick = {"max_nfev": 1, "n_starts": 1, "global_iterations": 0}
+    _, plain = fv.calibrate(rows, **quick)
+    _, blind = fv.calibrate(rows, weights={"punch_force_N": 0.0}, **quick)
+    assert blind["cost_before"] < 1e-6 < plain["cost_before"] and blind["weights"] == {"punch_force_N": 0.0}
+    assert fv.parse_weights(["ranking=3", "harmonic=0.5"]) == {"ranking": 3.0, "harmonic": 0.5}
+    _write_dataset(tmp_path / "fe", rows)
+    base = ["--data", str(tmp_path / "fe"), "--out", str(tmp_path / "out")]
+    for bad, message in ((["--calibrate", "--weight", "force=2"], "GROUP one of"),
+                         (["--calibrate", "--weight", "ranking=-1"], ">= 0"),
+                         (["--calibrate", "--weight", "ranking=nan"], ">= 0"),
+                         (["--weight", "ranking=2"], "--calibrate")):
+        assert fv.main_validate(base + bad) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err
 
 
 def _write_dataset(path: Path, rows: list[dict], config: fem.FemConfig | None = None) -> None:
