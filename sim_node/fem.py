@@ -603,6 +603,10 @@ class SolverOutcome:
     # Stopped from outside (wall-clock limit, SIGTERM/SIGKILL/SIGINT/SIGHUP): a fact about the machine's
     # load and its operator, not about the model. A crash of ccx itself (SIGSEGV, SIGABRT) is not transient.
     transient: bool = False
+    # ccx itself died (a signal of its own, e.g. SIGABRT on "stack smashing detected"), rather than
+    # giving up on the model (*ERROR, too many cutbacks): a defect of the solver that another increment
+    # sequence may avoid.
+    crashed: bool = False
 
 
 _EXTERNAL_STOP_SIGNALS = {signal.SIGTERM, signal.SIGKILL, signal.SIGINT, signal.SIGHUP}
@@ -637,6 +641,17 @@ def solver_failure_message(log_text: str) -> str:
             return " ".join(match.group(0).split())
     tail = " ".join(log_text.strip().splitlines()[-3:])
     return f"ccx stopped without 'Job finished' (last output: {tail[:200]})"
+
+
+# A solve that crashes ccx is run once more with the maximum increment scaled by this.
+CRASH_RETRY_INCREMENT_FACTOR = 0.8
+
+
+def crash_retry_config(config: FemConfig) -> FemConfig:
+    """The config of the one retry after a ccx crash: the same deck with a finer maximum increment."""
+    solver = dataclasses.replace(config.solver,
+                                 max_increment_mm=config.solver.max_increment_mm * CRASH_RETRY_INCREMENT_FACTOR)
+    return dataclasses.replace(config, solver=solver)
 
 
 def run_ccx(deck: str, workdir: str | os.PathLike | None = None, config: FemConfig | None = None,
@@ -677,7 +692,9 @@ def run_ccx(deck: str, workdir: str | os.PathLike | None = None, config: FemConf
         stopped = code < 0 and -code in _EXTERNAL_STOP_SIGNALS
         if stopped:
             message = f"ccx was stopped by {signal.Signals(-code).name} from outside"
-        return SolverOutcome(finished, message, dat_text, wall, increments, transient=stopped)
+        # died of its own signal: negative code, or a shell's 128 + signal
+        crashed = not finished and not stopped and (code < 0 or 128 < code < 160)
+        return SolverOutcome(finished, message, dat_text, wall, increments, transient=stopped, crashed=crashed)
     finally:
         if not keep:
             shutil.rmtree(scratch, ignore_errors=True)
@@ -890,6 +907,8 @@ class FemResult:
     transient: bool = False  # failed for a reason outside the model (time limit): not cached, retried
     # Deepest blank node inside the punch over the printed increments (`punch_penetration`); NaN unmeasured.
     max_punch_penetration_mm: float = math.nan
+    # How the solve deviated from the config, e.g. the smaller increment of a retry after a ccx crash.
+    solver_note: str = ""
 
     def rewards(self, config: FemConfig | None = None) -> np.ndarray:
         """Terminal reward vector (infeed, thickness) on the 0..10 scale (`reward_vector`)."""
@@ -900,7 +919,8 @@ class FemResult:
                 "observations": np.asarray(self.observations).tolist(), "rim_draw_in_mm": self.rim_draw_in_mm,
                 "min_thickness_mm": self.min_thickness_mm, "failed": self.failed, "message": self.message,
                 "wall_s": self.wall_s, "increments": self.increments, "complete": self.complete,
-                "transient": self.transient, "max_punch_penetration_mm": self.max_punch_penetration_mm}
+                "transient": self.transient, "max_punch_penetration_mm": self.max_punch_penetration_mm,
+                "solver_note": self.solver_note}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> FemResult:
@@ -911,7 +931,8 @@ class FemResult:
                        failed=bool(data["failed"]), message=str(data.get("message", "")),
                        wall_s=float(data.get("wall_s", 0.0)), increments=int(data.get("increments", 0)),
                        complete=bool(data.get("complete", False)), transient=bool(data.get("transient", False)),
-                       max_punch_penetration_mm=float(data.get("max_punch_penetration_mm", math.nan)))
+                       max_punch_penetration_mm=float(data.get("max_punch_penetration_mm", math.nan)),
+                       solver_note=str(data.get("solver_note", "")))
         except (KeyError, TypeError, ValueError) as exc:
             raise FemError(f"stored FE result is malformed: {exc!r}") from exc
 
@@ -1008,8 +1029,17 @@ class FemSimulator:
             return hit
         self.solves += 1
         outcome = run_ccx(build_input_deck(prefix, friction, self.config), self.workdir, self.config)
+        note = ""
+        if outcome.crashed:
+            # ccx 2.20 dies ("stack smashing detected") at some increments; a finer increment sequence
+            # gets past it, at a result within the increment tolerance (docs/fem.md)
+            retry = crash_retry_config(self.config)
+            note = (f"ccx crashed ({outcome.message}); solved again with max increment "
+                    f"{retry.solver.max_increment_mm:.4g} mm")
+            self.solves += 1
+            outcome = run_ccx(build_input_deck(prefix, friction, retry), self.workdir, retry)
         states = None
-        message = f"solver failed: {outcome.message}"
+        message = f"solver failed: {outcome.message}" + (f" ({note})" if note else "")
         blocks: list[DatBlock] = []
         if outcome.ok:
             try:
@@ -1018,10 +1048,10 @@ class FemSimulator:
             except FemError as exc:
                 message = f"unreadable solver output: {exc}"
         if states is None:
-            self._store_completed_prefixes(outcome.dat_text, prefix, friction)
+            self._store_completed_prefixes(outcome.dat_text, prefix, friction, note)
             failed = FemResult(prefix, float(friction), np.full((len(prefix) + 1, 4), np.nan), math.nan, math.nan,
                                True, message, outcome.wall_s, outcome.increments, len(prefix) == self.config.n_stages,
-                               transient=outcome.transient)
+                               transient=outcome.transient, solver_note=note)
             if not failed.transient:  # a run stopped from outside may well finish when left alone
                 self.store(failed)
             return failed
@@ -1029,13 +1059,13 @@ class FemSimulator:
         result = None
         for length in range(1, len(prefix) + 1):
             result = observables_from_states(states[:length + 1], prefix[:length], friction, self.config, model)
-            result.wall_s, result.increments = outcome.wall_s, outcome.increments
+            result.wall_s, result.increments, result.solver_note = outcome.wall_s, outcome.increments, note
             result.max_punch_penetration_mm = punch_penetration(blocks, self.config, model, length + 1.0).max_mm
             self.store(result)
         assert result is not None
         return result
 
-    def _store_completed_prefixes(self, dat_text: str, prefix: list[float], friction: float) -> int:
+    def _store_completed_prefixes(self, dat_text: str, prefix: list[float], friction: float, note: str = "") -> int:
         """After a failed solve, cache the shorter prefixes whose stages did finish (their step ends
         are in the .dat file before the failure); returns how many were stored."""
         try:
@@ -1051,6 +1081,7 @@ class FemSimulator:
             for length in range(1, steps):
                 result = observables_from_states(states[:length + 1], prefix[:length], friction, self.config, model)
                 result.max_punch_penetration_mm = punch_penetration(blocks, self.config, model, length + 1.0).max_mm
+                result.solver_note = note
                 self.store(result)
             return steps - 1
         return 0

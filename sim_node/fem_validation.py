@@ -136,7 +136,8 @@ def plan_decision_runs(process_config=None) -> list[PlannedRun]:
 CSV_FIELDS = (["run_id", "kind", "friction"] + [f"action_{k}" for k in range(5)]
               + [f"{name}_{k}" for name in ("punch_force_N", "blank_infeed_mm", "bh_offset_mm") for k in range(1, 6)]
               + ["rim_draw_in_mm", "min_thickness_mm", "reward_infeed", "reward_thickness", "failed", "message",
-                 "radial_elements", "thickness_elements", "wall_s", "increments", "max_punch_penetration_mm"])
+                 "radial_elements", "thickness_elements", "wall_s", "increments", "max_punch_penetration_mm",
+                 "solver_note"])
 
 
 def _row(run: PlannedRun, result: fem.FemResult, config: fem.FemConfig) -> dict[str, Any]:
@@ -150,7 +151,8 @@ def _row(run: PlannedRun, result: fem.FemResult, config: fem.FemConfig) -> dict[
                reward_infeed=float(rewards[0]), reward_thickness=float(rewards[1]), failed=result.failed,
                message=result.message, radial_elements=config.mesh.radial_elements,
                thickness_elements=config.mesh.thickness_elements, wall_s=round(result.wall_s, 1),
-               increments=result.increments, max_punch_penetration_mm=result.max_punch_penetration_mm)
+               increments=result.increments, max_punch_penetration_mm=result.max_punch_penetration_mm,
+               solver_note=result.solver_note)
     return row
 
 

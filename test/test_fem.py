@@ -460,6 +460,29 @@ def test_stages_finished_before_a_crash_are_kept(tmp_path):
     assert sim.cached([40.0, 60.0], 0.028).failed  # the failure itself is remembered too
 
 
+def test_a_solve_that_crashes_ccx_is_solved_again_with_a_finer_increment(tmp_path):
+    # the first run dies as ccx 2.20 does at some increments; the retry (its deck kept for the check) works
+    decks = tmp_path / "decks"
+    decks.mkdir()
+    body = (f'n=$(ls {decks} | wc -l); cp job.inp {decks}/$n.inp\n'
+            f'if [ "$n" = 0 ]; then echo " *** stack smashing detected ***: terminated"; exit 134; fi\n'
+            f'cp {DATA} job.dat\necho " Job finished"\n')
+    config = _fake_config(_fake_ccx(tmp_path, body))
+    sim = fem.FemSimulator(config, cache_dir=tmp_path / "cache")
+    result = sim.simulate([40.0], 0.028)
+    assert not result.failed and sim.solves == 2
+    finer = config.solver.max_increment_mm * fem.CRASH_RETRY_INCREMENT_FACTOR
+    assert "stack smashing" in result.solver_note and f"max increment {finer:.4g} mm" in result.solver_note
+    static = [[line for line in (decks / f"{k}.inp").read_text().splitlines()
+               if line.count(",") == 3 and line.split(",")[1].strip() == "1.0"] for k in (0, 1)]
+    assert static[0] != static[1] and len(static[0]) == len(static[1])
+    assert sim.cached([40.0], 0.028).solver_note == result.solver_note  # the cache keeps the note
+    # a solver that gives up on the model (*ERROR) is not retried
+    gives_up = fem.FemSimulator(_fake_config(_fake_ccx(tmp_path, 'echo " *ERROR: too many cutbacks"\nexit 201\n')),
+                                cache_dir=tmp_path / "cache2")
+    assert gives_up.simulate([40.0], 0.028).failed and gives_up.solves == 1
+
+
 def test_a_timed_out_solve_is_neither_cached_nor_recorded(tmp_path):
     # A run stopped by the wall-clock limit (e.g. starved by other jobs) says nothing about the model.
     exe = _fake_ccx(tmp_path, "sleep 5\n")
