@@ -149,7 +149,10 @@ def test_tables_match_the_records(tiny_run, tmp_path):
     ev = run.evaluations
     sel = (ev["variant"] == "on_policy") & (ev["task_position"] == 1) & (ev["task_episode"] == 20)
     assert row["oracle_fraction"] == pytest.approx(ev["oracle_fraction"][sel].mean())
-    assert np.all((ev["oracle_fraction"] > 0) & (ev["oracle_fraction"] <= 1.0 + 0.2))
+    # a greedy policy of 20 episodes may still draw in too much (infeed reward 0, so H = 0)
+    assert np.all(ev["oracle_h"] > 0)
+    np.testing.assert_allclose(ev["oracle_fraction"], ev["greedy_h"] / ev["oracle_h"], rtol=1e-6)
+    assert np.all((ev["oracle_fraction"] >= 0) & (ev["oracle_fraction"] <= 1.0 + 0.2))
     diffs = study_figures.paired_difference_rows(run)
     d = next(x for x in diffs if x["variant"] == "off_policy" and x["position"] == "a" and x["bin"] == "0-10")
     base = [r["h"][(r["variant"] == "baseline") & (r["experiment"] == i) & (r["task_position"] == 0)
