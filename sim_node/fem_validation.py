@@ -324,9 +324,9 @@ def main_dataset(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--plan", choices=("reference", "decisions"), default="reference",
                         help="reference: constants, mesh check and random schedules (plan_runs); decisions: the "
                              "runs that test a fast model's choices (plan_decision_runs)")
-    parser.add_argument("--plan-process", default="config/process.yaml",
+    parser.add_argument("--plan-process", default=None,
                         help="process config of the fast model whose choices --plan decisions tests "
-                             "(default config/process.yaml, the default model)")
+                             "(default: the default model, config/process.yaml)")
     args = parser.parse_args(argv)
     try:
         config = fem.FemConfig.from_yaml(args.config) if args.config else fem.FemConfig()
@@ -335,11 +335,11 @@ def main_dataset(argv: Sequence[str] | None = None) -> int:
             from sim_node.process import ConfigError, ProcessConfig
 
             try:
-                planner = ProcessConfig.from_yaml(args.plan_process)
+                planner = ProcessConfig.from_yaml(args.plan_process) if args.plan_process else ProcessConfig()
             except ConfigError as exc:
                 raise ValueError(f"--plan-process: {exc}") from None
             plan = plan_decision_runs(planner)
-            plan_info = {"name": "decisions", "process_config": args.plan_process,
+            plan_info = {"name": "decisions", "process_config": args.plan_process or "default",
                          "calibration": planner.to_dict()["calibration"], "weights": DECISION_WEIGHTS,
                          "frictions": DECISION_FRICTIONS, "failure_frictions": FAILURE_FRICTIONS,
                          "fit_kinds": FIT_KINDS}
