@@ -137,6 +137,30 @@ def schedules_per_level(evaluation: GreedyEvaluation, j: int, levels: np.ndarray
     return out
 
 
+def loss_by_friction_level(evaluation: GreedyEvaluation, rows: Sequence[int], weights: Sequence[float],
+                           space, open_loop_schedule: Sequence[int]) -> dict[str, Any]:
+    """Where the learners' shortfall from the clairvoyant oracle lies, friction level by level.
+
+    Per level: its share of the evaluation episodes, the learners' mean H there, the clairvoyant H (the
+    best schedule for that friction), the best open-loop schedule's H, and the level's share of the total
+    shortfall (sum over episodes of clairvoyant - H, all learners of ``rows``)."""
+    h_space = solution_space.harmonic_mean(space.rewards, weights)  # (L, S)
+    open_loop = int(np.dot(open_loop_schedule, 7 ** np.arange(4, -1, -1)))
+    h = solution_space.harmonic_mean(evaluation.rewards[list(rows)], weights)  # (r, n)
+    level_of = np.array([int(np.argmin(np.abs(space.friction_levels - f))) for f in evaluation.friction])
+    shortfall = h_space.max(1)[level_of][None, :] - h
+    total = float(shortfall.sum())
+    out = {}
+    for i, level in enumerate(space.friction_levels):
+        at = level_of == i
+        if not at.any():
+            continue
+        out[f"{level:.3f}"] = {"episode_share": float(at.mean()), "greedy_h": float(h[:, at].mean()),
+                               "clairvoyant_h": float(h_space[i].max()), "open_loop_h": float(h_space[i, open_loop]),
+                               "shortfall_share": float(shortfall[:, at].sum() / total) if total > 0 else 0.0}
+    return out
+
+
 def summarize(values: np.ndarray, rng: np.random.Generator) -> dict[str, Any]:
     return {"worst": float(values.min()), "mean": float(values.mean()), "ci95": bootstrap_ci(values, rng),
             "per_seed": [round(float(v), 5) for v in values]}
@@ -173,6 +197,8 @@ def evaluate_group(group: Group, oracle: dict, space, eval_episodes: int, seeds:
             entry["feedback_gain"] = summarize((h - o["open_loop"]) / gap, rng)
         else:
             entry["feedback_gain"] = None  # feedback adds at most FEEDBACK_MARGIN: no gap to close
+        entry["loss_by_friction_level"] = loss_by_friction_level(evaluation, rows, w, space,
+                                                                 o["open_loop_schedule"])
         entry["schedules_per_friction_level"] = [schedules_per_level(evaluation, j, space.friction_levels)
                                                  for j in rows]
         entry["distinct_schedules_max_over_levels"] = [max(v["distinct"] for v in s.values())

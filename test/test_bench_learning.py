@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -38,3 +40,36 @@ def test_a_small_grid_on_a_named_process_records_it(tmp_path, capsys):
     assert len(fractions) == 2 and all(0.0 <= f <= 1.0 + 1e-9 for f in fractions)
     assert bench.main(args + ["--process-config", str(tmp_path / "missing.yaml")]) == 2
     assert "missing.yaml" in capsys.readouterr().err
+
+
+def test_the_shortfall_is_placed_at_the_friction_levels_where_it_arises():
+    import numpy as np
+
+    from morl_control.learning.evaluation import GreedyEvaluation
+    from sim_node import solution_space
+
+    bench = _bench()
+    space = solution_space.enumerate_solution_space()
+    w, schedule = (8.0, 2.0), [4, 3, 2, 3, 6]
+    index = int(np.dot(schedule, 7 ** np.arange(4, -1, -1)))
+    levels = space.friction_levels[[1, 1, 2, 4]]  # four episodes at three levels
+    h_space = solution_space.harmonic_mean(space.rewards, w)
+    best = h_space.argmax(1)
+    # learner 0 plays the fixed schedule, learner 1 the clairvoyant one (no shortfall)
+    rewards = np.stack([space.rewards[[1, 1, 2, 4], index], space.rewards[[1, 1, 2, 4], best[[1, 1, 2, 4]]]])
+    evaluation = GreedyEvaluation(mean_h=np.zeros(2), sem_h=np.zeros(2), mean_reward=np.zeros((2, 2)),
+                                  failure_rate=np.zeros(2), oracle_fraction=None,
+                                  schedules=np.zeros((2, 4, 5), dtype=int), rewards=rewards, friction=levels)
+    loss = bench.loss_by_friction_level(evaluation, [0], w, space, schedule)
+    assert set(loss) == {f"{space.friction_levels[i]:.3f}" for i in (1, 2, 4)}
+    assert sum(v["shortfall_share"] for v in loss.values()) == pytest.approx(1.0)
+    for i in (1, 2, 4):
+        entry = loss[f"{space.friction_levels[i]:.3f}"]
+        assert entry["greedy_h"] == pytest.approx(entry["open_loop_h"]) == pytest.approx(h_space[i, index])
+        assert entry["clairvoyant_h"] == pytest.approx(h_space[i].max())
+    gap = h_space[[1, 2, 4]].max(1) - h_space[[1, 2, 4], index]
+    share = loss[f"{space.friction_levels[1]:.3f}"]["shortfall_share"]
+    assert share == pytest.approx(2 * gap[0] / (2 * gap[0] + gap[1:].sum()))
+    both = bench.loss_by_friction_level(evaluation, [0, 1], w, space, schedule)
+    assert both[f"{space.friction_levels[1]:.3f}"]["greedy_h"] == pytest.approx(
+        (h_space[1, index] + h_space[1].max()) / 2)
