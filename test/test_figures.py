@@ -142,6 +142,23 @@ def test_results_page_states_the_window_and_writes_every_figure(run_dir, tmp_pat
         assert (tmp_path / "page" / name).stat().st_size > 10_000, name
 
 
+def test_the_wall_time_says_which_experiments_it_covers(run_dir, tmp_path, config):
+    import shutil
+
+    from morl_control.study.experiment import record_timing
+
+    total = config.experiments * 2  # off_policy and baseline
+    resumed = shutil.copytree(run_dir, tmp_path / "resumed")
+    record_timing(resumed, {"wall_s": 12.0, "experiments_run": 1}, "local", 2)  # the first run was interrupted
+    line = next(x for x in figures.write_results_page(resumed, tmp_path / "page").read_text().splitlines()
+                if x.startswith("- Wall time"))
+    assert "12 s" in line and f"covers 1 of the {total} experiments" in line
+    record_timing(resumed, {"wall_s": 30.0, "experiments_run": total - 1}, "local", 2)
+    line = next(x for x in figures.write_results_page(resumed, tmp_path / "page").read_text().splitlines()
+                if x.startswith("- Wall time"))
+    assert "42 s" in line and "covers" not in line
+
+
 def test_solution_space_png_is_named_by_its_friction(tmp_path, capsys):
     cfg = tmp_path / "coarse.yaml"
     cfg.write_text(yaml.safe_dump(COARSE))

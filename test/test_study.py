@@ -323,3 +323,11 @@ def test_sigterm_stops_the_worker_processes(tmp_path):
     while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(_alive(pid) for pid in workers), "worker processes outlived the interrupted study"
+
+
+def test_a_rewritten_page_names_the_command_that_makes_the_run(tiny_run, tmp_path):
+    config = str(tiny_run / "config.yaml")
+    args = [config, "--run-dir", str(tiny_run), "--results", str(tmp_path / "page"), "--no-progress"]
+    assert study.main([*args, "--report-only"]) == 0
+    command = next(x for x in (tmp_path / "page" / "README.md").read_text().splitlines() if x.startswith("- Command"))
+    assert command == f"- Command: `morl-study {' '.join(args)}`"

@@ -809,7 +809,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.results:
             from morl_control.study.figures import write_results_page
 
-            command = "morl-study " + " ".join(argv if argv is not None else sys.argv[1:])
+            # the page names the command that makes the run; --report-only only rewrites the page
+            command = "morl-study " + " ".join(a for a in (argv if argv is not None else sys.argv[1:])
+                                               if a != "--report-only")
             page = write_results_page(run_dir, args.results, command=command)
             print(f"results page: {page}")
     except (StudyConfigError, StudyError) as exc:

@@ -547,10 +547,15 @@ def write_results_page(run_dir: str | Path, out_dir: str | Path, command: str | 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timing_path = run.run_dir / "timing.json"
+    timed_note = ""
     if wall_s is None and timing_path.exists():
         timing = json.loads(timing_path.read_text())
         wall_s = timing["wall_s"]
         (out / "timing.json").write_text(json.dumps(timing, indent=1))
+        timed = sum(int(r["experiments_run"]) for r in timing["runs"])
+        total = run.config.experiments * len(run.variants)
+        if timed < total:  # an interrupted invocation records no time
+            timed_note = f"; it covers {timed} of the {total} experiments, the others' time was not recorded"
     cfg = run.config
     space = solution_space_of(cfg.process_config())
     figures = {}
@@ -580,7 +585,7 @@ def write_results_page(run_dir: str | Path, out_dir: str | Path, command: str | 
         f"- {cfg.experiments} experiments per variant, {cfg.tasks_per_sequence} tasks x {cfg.episodes_per_task} "
         f"episodes, bins of {cfg.bin_size} episodes, seed {cfg.seed}; greedy evaluation on "
         f"{cfg.eval_episodes} episodes at every bin end. Baseline tasks: {cfg.baseline_tasks}.",
-        *([f"- Wall time of the run: {wall_s:.0f} s ({os.cpu_count()} CPU cores here)"] if wall_s else []),
+        *([f"- Wall time of the run: {wall_s:.0f} s ({os.cpu_count()} CPU cores here){timed_note}"] if wall_s else []),
         "- Variants:", variants_md, "",
         "H is the weighted harmonic mean of the reward vector under the task's weights (0..10). Statistics are "
         "over experiments (each experiment's mean H in the bin is one sample); 95 % intervals are percentile "
