@@ -86,6 +86,12 @@ def fe_parts_table(parts: Sequence[dict[str, Any]]) -> dict[tuple[int, ...], np.
             for r in parts}
 
 
+def shown_path(path: str) -> str:
+    """A path inside the repository relative to it (results files name the same config on every machine)."""
+    resolved = Path(path).resolve()
+    return resolved.relative_to(REPO).as_posix() if resolved.is_relative_to(REPO) else str(path)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", nargs="+", type=parse_weight_pair, default=list(WEIGHTS))
@@ -131,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     train_lockstep([Group("default", "beta_3_15", process, learner, weights)], args.episodes, seed=7, log=log)
     train_s = time.perf_counter() - start
     results: dict[str, Any] = {
-        "process_config": args.process_config, "fem_config": fem_config.to_dict(),
+        "process_config": shown_path(args.process_config), "fem_config": fem_config.to_dict(),
         "fem_fingerprint": fem_config.fingerprint(), "solver": fem.ccx_version(fem_config),
         "episodes": args.episodes, "seeds": seeds, "weights": [list(w) for w in args.weights],
         "frictions": args.frictions, "train_s": train_s, "results": {}}

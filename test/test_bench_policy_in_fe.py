@@ -50,3 +50,9 @@ def test_each_policy_presses_its_part_from_its_own_observations():
     np.testing.assert_array_equal(again["schedules"], schedules)
     with pytest.raises(ValueError, match="one process per learner"):
         bench.press_in_loop(learner, [DeepDrawingProcess(process)], 0.042)
+
+
+def test_a_config_of_the_repository_is_recorded_relative_to_it(tmp_path):
+    module = _bench()
+    assert module.shown_path(str(REPO_ROOT / "config" / "process.yaml")) == "config/process.yaml"
+    assert module.shown_path(str(tmp_path / "mine.yaml")) == str(tmp_path / "mine.yaml")
