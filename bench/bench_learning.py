@@ -147,7 +147,7 @@ def loss_by_friction_level(evaluation: GreedyEvaluation, rows: Sequence[int], we
     h_space = solution_space.harmonic_mean(space.rewards, weights)  # (L, S)
     open_loop = int(np.dot(open_loop_schedule, 7 ** np.arange(4, -1, -1)))
     h = solution_space.harmonic_mean(evaluation.rewards[list(rows)], weights)  # (r, n)
-    level_of = np.array([int(np.argmin(np.abs(space.friction_levels - f))) for f in evaluation.friction])
+    level_of = np.abs(evaluation.friction[:, None] - space.friction_levels[None, :]).argmin(1)
     shortfall = h_space.max(1)[level_of][None, :] - h
     total = float(shortfall.sum())
     out = {}
