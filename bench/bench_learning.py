@@ -39,6 +39,7 @@ import torch
 
 from morl_control.learning.evaluation import GreedyEvaluation, evaluate_greedy
 from morl_control.learning.nfq import BatchedMorlNfq, ConfigError, LearnerConfig, StateNormalizer
+from morl_interfaces.facts import N_ACTIONS, N_STAGES
 from morl_interfaces.scalarization import parse_weight_pair
 from sim_node import solution_space
 from sim_node.process import ConfigError as ProcessConfigError
@@ -150,6 +151,7 @@ def loss_by_friction_level(evaluation: GreedyEvaluation, rows: Sequence[int], we
     level_of = np.abs(evaluation.friction[:, None] - space.friction_levels[None, :]).argmin(1)
     shortfall = h_space.max(1)[level_of][None, :] - h
     total = float(shortfall.sum())
+    regret = stage_regret(evaluation.schedules[list(rows)], level_of, h_space)  # (r, n, 5)
     out = {}
     for i, level in enumerate(space.friction_levels):
         at = level_of == i
@@ -157,8 +159,21 @@ def loss_by_friction_level(evaluation: GreedyEvaluation, rows: Sequence[int], we
             continue
         out[f"{level:.3f}"] = {"episode_share": float(at.mean()), "greedy_h": float(h[:, at].mean()),
                                "clairvoyant_h": float(h_space[i].max()), "open_loop_h": float(h_space[i, open_loop]),
-                               "shortfall_share": float(shortfall[:, at].sum() / total) if total > 0 else 0.0}
+                               "shortfall_share": float(shortfall[:, at].sum() / total) if total > 0 else 0.0,
+                               "stage_regret": [round(float(v), 5) for v in regret[:, at].mean((0, 1))]}
     return out
+
+
+def stage_regret(schedules: np.ndarray, level_of: np.ndarray, h_space: np.ndarray) -> np.ndarray:
+    """What each decision loses with the friction known: the best H reachable after the schedule's first
+    t actions minus the best after its first t + 1, per learner, episode and stage ``(r, n, 5)``; over the
+    stages it sums to the clairvoyant H minus the schedule's H at that friction."""
+    levels = h_space.shape[0]
+    index = schedules @ (N_ACTIONS ** np.arange(N_STAGES - 1, -1, -1))  # (r, n)
+    best = [h_space.reshape(levels, N_ACTIONS ** k, -1).max(2) for k in range(N_STAGES + 1)]  # after k actions
+    reachable = np.stack([best[k][level_of[None, :], index // N_ACTIONS ** (N_STAGES - k)]
+                          for k in range(N_STAGES + 1)], axis=-1)  # (r, n, 6)
+    return reachable[..., :-1] - reachable[..., 1:]
 
 
 def summarize(values: np.ndarray, rng: np.random.Generator) -> dict[str, Any]:

@@ -55,11 +55,13 @@ def test_the_shortfall_is_placed_at_the_friction_levels_where_it_arises():
     levels = space.friction_levels[[1, 1, 2, 4]]  # four episodes at three levels
     h_space = solution_space.harmonic_mean(space.rewards, w)
     best = h_space.argmax(1)
+    all_schedules = solution_space.all_schedules()
     # learner 0 plays the fixed schedule, learner 1 the clairvoyant one (no shortfall)
     rewards = np.stack([space.rewards[[1, 1, 2, 4], index], space.rewards[[1, 1, 2, 4], best[[1, 1, 2, 4]]]])
     evaluation = GreedyEvaluation(mean_h=np.zeros(2), sem_h=np.zeros(2), mean_reward=np.zeros((2, 2)),
                                   failure_rate=np.zeros(2), oracle_fraction=None,
-                                  schedules=np.zeros((2, 4, 5), dtype=int), rewards=rewards, friction=levels)
+                                  schedules=np.stack([np.tile(schedule, (4, 1)), all_schedules[best[[1, 1, 2, 4]]]]),
+                                  rewards=rewards, friction=levels)
     loss = bench.loss_by_friction_level(evaluation, [0], w, space, schedule)
     assert set(loss) == {f"{space.friction_levels[i]:.3f}" for i in (1, 2, 4)}
     assert sum(v["shortfall_share"] for v in loss.values()) == pytest.approx(1.0)
@@ -70,6 +72,31 @@ def test_the_shortfall_is_placed_at_the_friction_levels_where_it_arises():
     gap = h_space[[1, 2, 4]].max(1) - h_space[[1, 2, 4], index]
     share = loss[f"{space.friction_levels[1]:.3f}"]["shortfall_share"]
     assert share == pytest.approx(2 * gap[0] / (2 * gap[0] + gap[1:].sum()))
+    for i, g in zip((1, 2, 4), gap, strict=True):  # the stages' losses add up to the level's gap
+        assert sum(loss[f"{space.friction_levels[i]:.3f}"]["stage_regret"]) == pytest.approx(g, abs=1e-4)
     both = bench.loss_by_friction_level(evaluation, [0, 1], w, space, schedule)
     assert both[f"{space.friction_levels[1]:.3f}"]["greedy_h"] == pytest.approx(
         (h_space[1, index] + h_space[1].max()) / 2)
+
+
+def test_stage_regret_names_the_decision_that_loses():
+    import numpy as np
+
+    from sim_node import solution_space
+
+    bench = _bench()
+    space = solution_space.enumerate_solution_space()
+    h_space = solution_space.harmonic_mean(space.rewards, (9.0, 1.0))
+    level = 5
+    best = solution_space.all_schedules()[h_space[level].argmax()]
+    # the clairvoyant schedule with its last action, or its fourth, replaced by the worst alternative
+    variants = [best.copy() for _ in range(3)]
+    for stage, v in ((4, variants[1]), (3, variants[2])):
+        options = [np.r_[v[:stage], a, v[stage + 1:]] for a in range(7)]
+        v[:] = min(options, key=lambda s: h_space[level, int(np.dot(s, 7 ** np.arange(4, -1, -1)))])
+    regret = bench.stage_regret(np.stack(variants)[:, None, :], np.array([level]), h_space)[:, 0]
+    assert np.allclose(regret[0], 0.0)
+    assert np.allclose(regret[1, :4], 0.0) and regret[1, 4] > 0
+    assert np.allclose(regret[2, :3], 0.0) and regret[2, 3] > 0
+    value = h_space[level, [int(np.dot(v, 7 ** np.arange(4, -1, -1))) for v in variants]]
+    assert np.allclose(regret.sum(1), h_space[level].max() - value)
