@@ -7,6 +7,7 @@ off_policy_max: componentwise
 scalarization: harmonic
 state: row                    # the stage's observation row only
 input_scaling: range          # observation ranges (process config) only
+action_input: bhf             # the candidate BHF / 140 kN
 hidden_layers: [[5], [10, 10], [50, 50], [50, 50], [50, 50]]
 retrain_every: 50
 learning_rate: 0.7

@@ -46,6 +46,18 @@ def test_both_update_modes_learn_the_optimal_policy(update):
     assert learner.greedy_action(0, obs[0]) in (2, 3, 4)
 
 
+def test_one_hot_action_input_learns_the_optimal_policy():
+    config = paper(action_input="one_hot", retrain_every=25, **SMALL)
+    learner = MorlNfq(config, (5, 5), seed=1, normalizer=NORMALIZER)
+    assert [s.n_inputs for s in config.network_specs()] == [4 + 7] * 5  # the row state, one input per action
+    run_learner(learner, MatchingMdp(0), 250)
+    assert greedy_value(learner, MatchingMdp(99)) >= 0.85 * MatchingMdp.optimal_value
+    history = LearnerConfig(action_input="one_hot")
+    assert [s.n_inputs for s in history.network_specs()] == [4 * (t + 1) + 7 for t in range(5)]
+    assert [s.n_inputs for s in LearnerConfig(action_input="bhf").network_specs()] == [4 * (t + 1) + 1
+                                                                                       for t in range(5)]
+
+
 def test_expectation_deviation_off_policy_biased_on_policy_unbiased():
     config = dict(retrain_every=25, epsilon0=0.3, epsilon_decay=0.0, **SMALL)
     deviations = {}
@@ -173,7 +185,8 @@ def test_background_retrain_acts_on_old_models_until_installed():
     assert learner.models.trained[0] and np.any(learner.act(1, obs[0, 1]).q_table != 0)
 
 
-@pytest.mark.parametrize("base", [LearnerConfig.paper(), LearnerConfig()], ids=["paper", "default"])
+@pytest.mark.parametrize("base", [LearnerConfig.paper(), LearnerConfig(), LearnerConfig(action_input="one_hot"),
+                                  LearnerConfig(action_input="bhf")], ids=["paper", "default", "one_hot", "bhf"])
 def test_checkpoint_round_trip_continues_identically(tmp_path, base):
     learner = MorlNfq(replace(base, retrain_every=15, update="on_policy", **SMALL), (3, 7), seed=5,
                       normalizer=NORMALIZER)
@@ -308,6 +321,9 @@ def test_config_defaults_file_unknown_and_bad_keys(tmp_path):
         LearnerConfig.from_dict({"lbfgs": {"max_iters": 5}})
     with pytest.raises(ConfigError, match="update"):
         LearnerConfig.from_dict({"update": "sarsa"})
+    with pytest.raises(ConfigError, match="action_input"):
+        LearnerConfig.from_dict({"action_input": "onehot"})
+    assert LearnerConfig.paper().action_input == "bhf"
     with pytest.raises(ConfigError, match="retrain_every"):
         LearnerConfig.from_dict({"retrain_every": "often"})
     with pytest.raises(ConfigError, match="learning_rate"):

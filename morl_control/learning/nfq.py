@@ -12,10 +12,11 @@ Variants (``LearnerConfig.variant``):
 - ``weight_conditioned``: scalar Q_t(s, a, w), trained on D relabelled over a grid of weights, so a
   new w is served zero-shot.
 
-Network input of stage t: the state, then the candidate BHF / 140 kN, then (weight-conditioned only)
-w / sum(w). The state (``LearnerConfig.state``) is the stage's observation row normalized by
-``StateNormalizer`` (``row``, 4 values: the paper's) or the episode's rows 0..t so far (``history``,
-4 (t + 1) values), from which friction can be inferred.
+Network input of stage t: the state, then the candidate action (``LearnerConfig.action_input``: its BHF /
+140 kN, the paper's, or a one-hot vector over the 7 actions), then (weight-conditioned only) w / sum(w).
+The state (``LearnerConfig.state``) is the stage's observation row normalized by ``StateNormalizer``
+(``row``, 4 values: the paper's) or the episode's rows 0..t so far (``history``, 4 (t + 1) values), from
+which friction can be inferred.
 """
 from __future__ import annotations
 
@@ -47,8 +48,10 @@ from morl_interfaces.scalarization import WeightsError, scalarization, validate_
 # the index only; a press with other levels maps the same indices onto its own forces.
 ACTION_FEATURE_KN = np.asarray(DEFAULT_BHF_LEVELS_KN, dtype=float)
 BHF_SCALE_KN = float(max(DEFAULT_BHF_LEVELS_KN))
+ONE_HOT_ACTIONS = np.eye(N_ACTIONS)
 VARIANTS = ("morl", "baseline", "relabelled", "weight_conditioned")
 STATES = ("row", "history")
+ACTION_INPUTS = ("bhf", "one_hot")
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "learner.yaml"
 PREDICT_GROUP_ROWS = 1 << 16  # network input rows evaluated at once when predicting (memory bound)
 
@@ -77,6 +80,7 @@ class LearnerConfig:
     scalarization: str = "harmonic"
     state: str = "history"  # "history": the episode's rows so far; "row": the stage's observation row (paper)
     input_scaling: str = "data"  # "data": standardized over D at each fit; "range": observation ranges only
+    action_input: str = "bhf"  # "bhf": the candidate BHF / 140 kN (paper); "one_hot": one input per action
     hidden_layers: tuple[tuple[int, ...], ...] = ((5,), (10, 10), (50, 50), (50, 50), (50, 50))
     retrain_every: int = 50
     learning_rate: float = 0.7
@@ -96,7 +100,7 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         choices = {"variant": VARIANTS, "update": ("off_policy", "on_policy"),
                    "off_policy_max": ("componentwise", "scalarized"), "scalarization": ("harmonic", "arithmetic"),
-                   "state": STATES, "input_scaling": ("range", "data"),
+                   "state": STATES, "input_scaling": ("range", "data"), "action_input": ACTION_INPUTS,
                    "epsilon_index": ("task", "global")}
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
@@ -138,7 +142,8 @@ class LearnerConfig:
         return N_OBSERVATIONS * (stage + 1 if self.state == "history" else 1)
 
     def n_inputs(self, stage: int) -> int:
-        return self.state_size(stage) + 1 + (N_OBJECTIVES if self.variant == "weight_conditioned" else 0)
+        return (self.state_size(stage) + (N_ACTIONS if self.action_input == "one_hot" else 1)
+                + (N_OBJECTIVES if self.variant == "weight_conditioned" else 0))
 
     @property
     def keeps_data_across_tasks(self) -> bool:
@@ -221,7 +226,8 @@ class LearnerConfig:
 # The seed paper's learner (docs/decisions/learner.md, L1-L8): every setting the defaults improve on.
 PAPER_SETTINGS: dict[str, Any] = dict(
     variant="morl", update="off_policy", off_policy_max="componentwise", scalarization="harmonic", state="row",
-    input_scaling="range", hidden_layers=((5,), (10, 10), (50, 50), (50, 50), (50, 50)), retrain_every=50,
+    input_scaling="range", action_input="bhf", hidden_layers=((5,), (10, 10), (50, 50), (50, 50), (50, 50)),
+    retrain_every=50,
     learning_rate=0.7, discount=1.0, epsilon0=0.1, epsilon_decay=1e-3, epsilon_index="task", random_ties=True,
     reward_scale=10.0, ensemble=1, target_clip=False, warm_start=False,
     lbfgs=LbfgsSettings(max_iter=50, history_size=10, tolerance_grad=1e-6, tolerance_change=1e-9,
@@ -580,7 +586,11 @@ class BatchedMorlNfq:
 
     def _inputs(self, states: np.ndarray, actions: np.ndarray, weights: np.ndarray | None) -> torch.Tensor:
         """Network inputs (..., n_inputs) from normalized states (..., state size), actions (...), weights (..., 2)."""
-        parts = [states, (ACTION_FEATURE_KN[actions] / BHF_SCALE_KN)[..., None]]
+        if self.config.action_input == "one_hot":
+            action = ONE_HOT_ACTIONS[actions]
+        else:
+            action = (ACTION_FEATURE_KN[actions] / BHF_SCALE_KN)[..., None]
+        parts = [states, action]
         if self.config.variant == "weight_conditioned":
             assert weights is not None, "the weight-conditioned variant needs the weights"
             parts.append(weights / weights.sum(-1, keepdims=True))
