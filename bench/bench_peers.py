@@ -493,6 +493,13 @@ def run_project(seeds: Sequence[int], weights_list: Sequence[Sequence[float]], e
             "results": results}
 
 
+def process_mapping() -> dict[str, Any]:
+    """The process every algorithm trains and is judged on (the env's: the default), as a JSON mapping."""
+    from sim_node.process import ProcessConfig
+
+    return json.loads(json.dumps(ProcessConfig().to_dict()))
+
+
 def oracle_for(weights_list: Sequence[Sequence[float]]) -> dict[str, dict]:
     from sim_node import solution_space
     from sim_node.process import ProcessConfig
@@ -516,6 +523,7 @@ def table_markdown(results: dict[str, Any]) -> str:
         f"Greedy H(R, w) on {results['eval_episodes']} fresh episodes per seed, as a fraction of the clairvoyant "
         f"oracle at that weight: mean / worst (per seed). {results['episodes']} training episodes "
         f"({N_STAGES * results['episodes']} env steps) per run, seeds {results['seeds']}. "
+        f"Process: {results.get('process_config', 'not recorded')}. "
         f"Machine: {machine.get('cpu_model', '?')}, {machine.get('usable_cpus', '?')} usable CPUs.",
         "",
         f"| algorithm | trained | {head} |",
@@ -642,6 +650,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "fraction_of": "the clairvoyant oracle E_mu[max_schedule H(R, w)] (sim_node.solution_space.oracle_table)",
         "defaults": {"seeds": 3, "episodes": 1000, "eval_episodes": 2000, "weights": [list(w) for w in WEIGHTS]},
         "versions": versions(), "oracle": oracle, "algorithms": {},
+        "process_config": "default (config/process.yaml)", "process": process_mapping(),
     }
     if args.note:
         results["note"] = args.note
@@ -668,7 +677,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-BUDGET_KEYS = ("episodes", "eval_episodes", "seeds", "weights")
+BUDGET_KEYS = ("episodes", "eval_episodes", "seeds", "weights", "process")
 
 
 def same_budget(a: dict[str, Any], b: dict[str, Any]) -> bool:
