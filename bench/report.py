@@ -67,7 +67,8 @@ def _worst_mean(path: str) -> Callable[[dict], Any]:
 
 LEARNING_SPREADS = {"beta_3_15": "Beta(3, 15)", "beta_1_75_5": "Beta(1.75, 5)"}
 LEARNING_WEIGHTS = ("9_1", "8_2", "5_5", "2_8")
-LEARNING_CONFIGS = {"default": "defaults", "paper": "paper preset", "epsilon0_0.3": "defaults with epsilon0 0.3"}
+LEARNING_CONFIGS = {"default": "defaults", "paper": "paper preset", "epsilon0_0.3": "defaults with epsilon0 0.3",
+                    "action_input_one_hot": "defaults with one input per action"}
 LEARNING_ROWS = [("process", _get("process_config"), "")] + [
     (
         f"{label}, greedy H / clairvoyant oracle, worst / mean of 8 seeds, w = ({w.replace('_', ', ')}), "
@@ -108,6 +109,8 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
     "learning": LEARNING_ROWS,
     "learning_handfit": LEARNING_ROWS,
     "learning_exploration": LEARNING_ROWS,
+    "learning_action_input": LEARNING_ROWS,
+    "learning_action_input_wide": LEARNING_ROWS,
     "study": [
         ("batched L-BFGS against the autograd fit, K = 32, N = 1000", _get("training_K32_N1000.speedup"), "x"),
         ("batched L-BFGS, executed share of 1-thread matmul FLOP/s", _get("training_fraction_of_matmul_1_thread"), ""),
