@@ -48,10 +48,10 @@ from morl_interfaces.scalarization import WeightsError, scalarization, validate_
 # the index only; a press with other levels maps the same indices onto its own forces.
 ACTION_FEATURE_KN = np.asarray(DEFAULT_BHF_LEVELS_KN, dtype=float)
 BHF_SCALE_KN = float(max(DEFAULT_BHF_LEVELS_KN))
-ONE_HOT_ACTIONS = np.eye(N_ACTIONS)
+# Network inputs of each action index (rows), per LearnerConfig.action_input.
+ACTION_INPUTS = {"bhf": (ACTION_FEATURE_KN / BHF_SCALE_KN)[:, None], "one_hot": np.eye(N_ACTIONS)}
 VARIANTS = ("morl", "baseline", "relabelled", "weight_conditioned")
 STATES = ("row", "history")
-ACTION_INPUTS = ("bhf", "one_hot")
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "learner.yaml"
 PREDICT_GROUP_ROWS = 1 << 16  # network input rows evaluated at once when predicting (memory bound)
 
@@ -100,7 +100,7 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         choices = {"variant": VARIANTS, "update": ("off_policy", "on_policy"),
                    "off_policy_max": ("componentwise", "scalarized"), "scalarization": ("harmonic", "arithmetic"),
-                   "state": STATES, "input_scaling": ("range", "data"), "action_input": ACTION_INPUTS,
+                   "state": STATES, "input_scaling": ("range", "data"), "action_input": tuple(ACTION_INPUTS),
                    "epsilon_index": ("task", "global")}
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
@@ -142,7 +142,7 @@ class LearnerConfig:
         return N_OBSERVATIONS * (stage + 1 if self.state == "history" else 1)
 
     def n_inputs(self, stage: int) -> int:
-        return (self.state_size(stage) + (N_ACTIONS if self.action_input == "one_hot" else 1)
+        return (self.state_size(stage) + ACTION_INPUTS[self.action_input].shape[1]
                 + (N_OBJECTIVES if self.variant == "weight_conditioned" else 0))
 
     @property
@@ -586,11 +586,7 @@ class BatchedMorlNfq:
 
     def _inputs(self, states: np.ndarray, actions: np.ndarray, weights: np.ndarray | None) -> torch.Tensor:
         """Network inputs (..., n_inputs) from normalized states (..., state size), actions (...), weights (..., 2)."""
-        if self.config.action_input == "one_hot":
-            action = ONE_HOT_ACTIONS[actions]
-        else:
-            action = (ACTION_FEATURE_KN[actions] / BHF_SCALE_KN)[..., None]
-        parts = [states, action]
+        parts = [states, ACTION_INPUTS[self.config.action_input][actions]]
         if self.config.variant == "weight_conditioned":
             assert weights is not None, "the weight-conditioned variant needs the weights"
             parts.append(weights / weights.sum(-1, keepdims=True))
