@@ -1,6 +1,7 @@
 """The learned policy in the FE: trained on the fast model, choosing each stage's BHF from CalculiX's output.
 
-For every weight (default (5, 5), (2, 8), (8, 2)), ``--seeds`` learners with the learner's defaults train
+For every weight (default (5, 5), (2, 8), (8, 2)), ``--seeds`` learners (``--learner-config``, default
+config/learner.yaml; its settings go into the result) train
 ``--episodes`` episodes on the fast model (``--process-config``; default the shipped default process) in
 lockstep (``bench_learning.train_lockstep``). Each greedy policy then presses one part per friction
 (``--frictions``, default 0.028 and 0.056) on the FE backend, ``sim_node.fem.FemProcess`` (the press
@@ -99,6 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=1, help="learners per weight (seeds 100, 101, ...)")
     parser.add_argument("--episodes", type=int, default=1000, help="training episodes on the fast model")
     parser.add_argument("--process-config", default=str(REPO / "config" / "process.yaml"))
+    parser.add_argument("--learner-config", default=str(REPO / "config" / "learner.yaml"),
+                        help="learner YAML (LearnerConfig.from_yaml); its settings are written to the result")
     parser.add_argument("--fem-config", default=str(REPO / "data" / "fe" / "cax8_deck2" / "fem.yaml"))
     parser.add_argument("--fe-data", default=str(REPO / "data" / "fe" / "cax8_deck2"),
                         help="FE dataset whose runs give the best known and constant parts ('' = none)")
@@ -110,6 +113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         process = ProcessConfig.from_yaml(args.process_config)
+        learner_config = LearnerConfig.from_yaml(args.learner_config)
         fem_config = fem.FemConfig.for_process(process, fem.FemConfig.read_overrides(args.fem_config))
         data_dir = Path(args.fe_data) if args.fe_data else None
         for friction in args.frictions:
@@ -130,14 +134,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     seeds = list(range(100, 100 + args.seeds))
     weights = np.repeat(np.asarray(args.weights, dtype=float), args.seeds, axis=0)  # weight-major
-    learner = BatchedMorlNfq(LearnerConfig.from_dict({}), len(weights), weights, seed=seeds * len(args.weights),
+    learner = BatchedMorlNfq(learner_config, len(weights), weights, seed=seeds * len(args.weights),
                              normalizer=StateNormalizer.from_process_config(process))
     start = time.perf_counter()
     log(f"training {len(weights)} learners {args.episodes} episodes on {args.process_config}")
     train_lockstep([Group("default", "beta_3_15", process, learner, weights)], args.episodes, seed=7, log=log)
     train_s = time.perf_counter() - start
     results: dict[str, Any] = {
-        "process_config": shown_path(args.process_config), "fem_config": fem_config.to_dict(),
+        "process_config": shown_path(args.process_config), "learner_config": learner_config.to_dict(),
+        "fem_config": fem_config.to_dict(),
         "fem_fingerprint": fem_config.fingerprint(), "solver": fem.ccx_version(fem_config),
         "episodes": args.episodes, "seeds": seeds, "weights": [list(w) for w in args.weights],
         "frictions": args.frictions, "train_s": train_s, "results": {}}

@@ -56,3 +56,11 @@ def test_a_config_of_the_repository_is_recorded_relative_to_it(tmp_path):
     module = _bench()
     assert module.shown_path(str(REPO_ROOT / "config" / "process.yaml")) == "config/process.yaml"
     assert module.shown_path(str(tmp_path / "mine.yaml")) == str(tmp_path / "mine.yaml")
+
+
+def test_a_bad_learner_config_is_one_line_and_exit_status_2(tmp_path, capsys):
+    bad = tmp_path / "learner.yaml"
+    bad.write_text("action_input: onehot\n")
+    assert _bench().main(["--learner-config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "action_input" in err
