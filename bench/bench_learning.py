@@ -55,7 +55,7 @@ PARTS = ("grid", "zero_shot")
 # beta_3_15 is the default process's; beta_1_75_5 the wider spread of the authors' published environment.
 FRICTIONS = {"beta_3_15": {"alpha": 3.0, "beta": 15.0}, "beta_1_75_5": {"alpha": 1.75, "beta": 5.0}}
 WEIGHTS = ((9.0, 1.0), (8.0, 2.0), (5.0, 5.0), (2.0, 8.0))
-CONFIGS = {"default": {}, "paper": {"preset": "paper"}, "action_input_one_hot": {"action_input": "one_hot"}}
+CONFIGS = {"default": {}, "paper": {"preset": "paper"}, "action_input_bhf": {"action_input": "bhf"}}
 ZERO_SHOT_TRAIN = (5.0, 5.0)
 ZERO_SHOT_WEIGHTS = ((7.5, 2.5), (3.5, 6.5))
 ZERO_SHOT_VARIANTS = ("weight_conditioned", "relabelled", "morl")

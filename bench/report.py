@@ -67,19 +67,22 @@ def _worst_mean(path: str) -> Callable[[dict], Any]:
 
 LEARNING_SPREADS = {"beta_3_15": "Beta(3, 15)", "beta_1_75_5": "Beta(1.75, 5)"}
 LEARNING_WEIGHTS = ("9_1", "8_2", "5_5", "2_8")
-LEARNING_CONFIGS = {"default": "defaults", "paper": "paper preset", "epsilon0_0.3": "defaults with epsilon0 0.3",
-                    "action_input_one_hot": "defaults with one input per action"}
-LEARNING_ROWS = [("process", _get("process_config"), "")] + [
-    (
-        f"{label}, greedy H / clairvoyant oracle, worst / mean of 8 seeds, w = ({w.replace('_', ', ')}), "
-        f"friction {spread}",
-        _worst_mean(f"results.{config}.{key}.w_{w}.fraction_of_clairvoyant"),
-        "",
-    )
-    for config, label in LEARNING_CONFIGS.items()
-    for key, spread in LEARNING_SPREADS.items()
-    for w in LEARNING_WEIGHTS
-]
+BHF_INPUT = "defaults with the BHF input (action_input: bhf)"
+
+
+def learning_rows(labels: dict[str, str]) -> list[tuple[str, Callable[[dict], Any], str]]:
+    """bench_learning's worst / mean per configuration (``labels``: config name -> what it is), spread, weight."""
+    return [("process", _get("process_config"), "")] + [
+        (
+            f"{label}, greedy H / clairvoyant oracle, worst / mean of 8 seeds, w = ({w.replace('_', ', ')}), "
+            f"friction {spread}",
+            _worst_mean(f"results.{config}.{key}.w_{w}.fraction_of_clairvoyant"),
+            "",
+        )
+        for config, label in labels.items()
+        for key, spread in LEARNING_SPREADS.items()
+        for w in LEARNING_WEIGHTS
+    ]
 
 
 # The figures the README's summary quotes, by results file: (label, how to read it, unit).
@@ -106,11 +109,11 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
             "",
         ),
     ],
-    "learning": LEARNING_ROWS,
-    "learning_handfit": LEARNING_ROWS,
-    "learning_exploration": LEARNING_ROWS,
-    "learning_action_input": LEARNING_ROWS,
-    "learning_action_input_wide": LEARNING_ROWS,
+    "learning": learning_rows({"default": "defaults", "paper": "paper preset"}),
+    "learning_action_input_bhf": learning_rows({"action_input_bhf": BHF_INPUT}),
+    # these runs' "default" fed the BHF: their recorded configs name no action_input
+    "learning_handfit": learning_rows({"default": BHF_INPUT, "paper": "paper preset"}),
+    "learning_exploration": learning_rows({"default": BHF_INPUT, "epsilon0_0.3": f"{BHF_INPUT} and epsilon0 0.3"}),
     "study": [
         ("batched L-BFGS against the autograd fit, K = 32, N = 1000", _get("training_K32_N1000.speedup"), "x"),
         ("batched L-BFGS, executed share of 1-thread matmul FLOP/s", _get("training_fraction_of_matmul_1_thread"), ""),

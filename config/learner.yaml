@@ -7,7 +7,7 @@ off_policy_max: scalarized    # scalarized (a' = argmax f(Q_t+1, w)) | component
 scalarization: harmonic       # harmonic (paper) | arithmetic
 state: history                # history: the episode's observation rows 0..t | row: row t only (paper)
 input_scaling: data           # data: state inputs standardized over D at each fit | range: ranges only (paper)
-action_input: bhf             # bhf: the candidate BHF / 140 kN (paper) | one_hot: one input per action
+action_input: one_hot         # one_hot: one network input per action | bhf: the candidate BHF / 140 kN (paper)
 hidden_layers:                # per stage t = 0..4 (paper: 5 | 10,10 | 50,50 x3)
   - [5]
   - [10, 10]

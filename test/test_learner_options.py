@@ -16,7 +16,7 @@ from synthetic_mdp import NORMALIZER, MatchingMdp, run_learner
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = dict(hidden_layers=((5,), (10, 10), (20, 20), (20, 20), (20, 20)), lbfgs=LbfgsSettings(max_iter=60))
-PAPER_ROW = dict(state="row", input_scaling="range", warm_start=False, target_clip=False)
+PAPER_ROW = dict(state="row", input_scaling="range", action_input="bhf", warm_start=False, target_clip=False)
 TINY_LONG_FIT = dict(hidden_layers=((5,), (5, 5), (10, 10), (10, 10), (10, 10)), lbfgs=LbfgsSettings(max_iter=100))
 
 
@@ -70,8 +70,10 @@ def test_history_state_acts_on_an_observation_the_current_row_no_longer_shows():
 
 
 def test_history_inputs_grow_by_one_row_per_stage():
-    config = LearnerConfig(state="history", variant="weight_conditioned")
+    config = LearnerConfig(state="history", variant="weight_conditioned", action_input="bhf")
     assert [s.n_inputs for s in config.network_specs()] == [4 + 1 + 2, 8 + 1 + 2, 12 + 1 + 2, 16 + 1 + 2, 20 + 1 + 2]
+    one_hot = LearnerConfig(state="history", variant="weight_conditioned")
+    assert [s.n_inputs for s in one_hot.network_specs()] == [4 * (t + 1) + 7 + 2 for t in range(5)]
     assert [s.n_inputs for s in LearnerConfig(**PAPER_ROW).network_specs()] == [5] * 5
 
 

@@ -1,11 +1,12 @@
 """The MORL-NFQ learner: learning on synthetic MDPs, variants, reconfiguration, seeds, checkpoints, bad input."""
+import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
-from morl_control.learning.checkpoint import CheckpointError
+from morl_control.learning.checkpoint import CheckpointError, payload_digest
 from morl_control.learning.evaluation import expectation_deviation
 from morl_control.learning.nfq import BatchedMorlNfq, ConfigError, EpisodeError, LearnerConfig, MorlNfq
 from morl_control.learning.qfunction import LbfgsSettings
@@ -201,6 +202,22 @@ def test_checkpoint_round_trip_continues_identically(tmp_path, base):
     b = run_learner(loaded, MatchingMdp(2), 20)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
     assert all(torch.equal(x, y) for x, y in zip(learner.models.thetas, loaded.models.thetas, strict=True))
+
+
+def test_a_checkpoint_config_without_action_input_loads_with_the_bhf_input(tmp_path):
+    learner = MorlNfq(paper(retrain_every=15, **SMALL), (5, 5), seed=2, normalizer=NORMALIZER)
+    run_learner(learner, MatchingMdp(0), 15)
+    path = tmp_path / "learner.pt"
+    learner.save(path)
+    payload = torch.load(path, weights_only=True)
+    meta = json.loads(payload["metadata_json"])
+    del meta["config"]["action_input"]
+    payload["metadata_json"] = json.dumps(meta)
+    payload["digest"] = payload_digest(payload)
+    torch.save(payload, path)
+    loaded = MorlNfq.load(path)
+    assert LearnerConfig().action_input == "one_hot" and loaded.config.action_input == "bhf"
+    np.testing.assert_array_equal(loaded.q_values(4, np.ones((1, 2, 4))), learner.q_values(4, np.ones((1, 2, 4))))
 
 
 def test_batched_checkpoint_round_trip(tmp_path):

@@ -19,7 +19,7 @@ LEARNER_PARAMETER_DOCS = {
     "variant": "morl (the paper's vector Q) | baseline (scalar NFQ, D reset per task) | relabelled | "
                "weight_conditioned",
     "update": "off_policy (the paper's Q-learning target) | on_policy (SARSA)",
-    "action_input": "bhf (the paper's: the candidate BHF / 140 kN) | one_hot (one network input per action)",
+    "action_input": "one_hot (one network input per action) | bhf (the paper's: the candidate BHF / 140 kN)",
     "learning_rate": "alpha of the NFQ target update (paper: 0.7)",
     "epsilon0": "initial exploration rate (paper: 0.1)",
     "epsilon_decay": "lambda of epsilon_i = epsilon0 * exp(-lambda i) (paper: 1e-3)",

@@ -71,8 +71,9 @@ class EpisodeError(ValueError):
 @dataclass(frozen=True)
 class LearnerConfig:
     """All learner settings. The defaults are the paper's method with the changes docs/learner.md
-    measures (history state, data input scaling, scalarized off-policy maximum, epsilon0 0.2, warm-started
-    fits of 150 L-BFGS steps, ensembles of 3); ``paper()`` gives the paper's settings."""
+    measures (history state, data input scaling, one input per action, scalarized off-policy maximum,
+    epsilon0 0.2, warm-started fits of 150 L-BFGS steps, ensembles of 3); ``paper()`` gives the paper's
+    settings."""
 
     variant: str = "morl"
     update: str = "off_policy"  # "off_policy" (Q-learning target) or "on_policy" (SARSA, a' sampled)
@@ -80,7 +81,7 @@ class LearnerConfig:
     scalarization: str = "harmonic"
     state: str = "history"  # "history": the episode's rows so far; "row": the stage's observation row (paper)
     input_scaling: str = "data"  # "data": standardized over D at each fit; "range": observation ranges only
-    action_input: str = "bhf"  # "bhf": the candidate BHF / 140 kN (paper); "one_hot": one input per action
+    action_input: str = "one_hot"  # "one_hot": one input per action; "bhf": the candidate BHF / 140 kN (paper)
     hidden_layers: tuple[tuple[int, ...], ...] = ((5,), (10, 10), (50, 50), (50, 50), (50, 50))
     retrain_every: int = 50
     learning_rate: float = 0.7
