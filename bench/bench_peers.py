@@ -616,7 +616,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--report-only", action="store_true", help="rewrite the table and figure from --out")
     parser.add_argument("--note", default="", help="a line on how this run was made, kept in the JSON and the table")
     parser.add_argument("--merge", action="store_true",
-                        help="keep the other algorithms already in --out (same episodes, seeds, weights, evaluation)")
+                        help="keep the other algorithms and seeds already in --out (same episodes, weights, "
+                             "evaluation and process); a seed run again replaces its rows")
     args = parser.parse_args(argv)
     if args.report_only:
         if not args.out.exists():
@@ -677,25 +678,52 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-BUDGET_KEYS = ("episodes", "eval_episodes", "seeds", "weights", "process")
+BUDGET_KEYS = ("episodes", "eval_episodes", "weights", "process")
 
 
 def same_budget(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return all(a.get(k) == b.get(k) for k in BUDGET_KEYS)
 
 
+def run_seeds(run: dict[str, Any]) -> set[int]:
+    return set(run["seeds"]) if "seeds" in run else {run["seed"]}
+
+
+def merge_entry(previous: dict[str, Any], own: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+    """One algorithm's seeds from two runs: this run's seeds replace the same seeds of ``previous``; the
+    summaries are recomputed over all. Another configuration of the algorithm (``settings``) replaces
+    ``previous`` whole."""
+    if previous.get("settings") != own.get("settings"):
+        return own
+    mine = set().union(*(run_seeds(r) for r in own["runs"]))
+    runs = [r for r in previous["runs"] if not run_seeds(r) & mine] + own["runs"]
+    results = {}
+    for key in dict.fromkeys([*previous["results"], *own["results"]]):
+        rows = {r["seed"]: r for r in previous["results"].get(key, {}).get("per_seed", [])}
+        rows.update({r["seed"]: r for r in own["results"].get(key, {}).get("per_seed", [])})
+        merged = [rows[seed] for seed in sorted(rows)]
+        results[key] = {**summarize_runs(merged, rng), "per_seed": merged}
+    kept_previous = len(runs) > len(own["runs"])
+    wall_s = own.get("wall_s", 0.0) + (previous.get("wall_s", 0.0) if kept_previous else 0.0)
+    return {**own, "runs": runs, "results": results, "wall_s": round(wall_s, 1)}
+
+
 def write_results(path: Path, results: dict[str, Any], own: dict[str, Any], merge: bool) -> dict[str, Any]:
     """Write this run's algorithms; with ``merge``, also those another run left in ``path`` (read just now,
-    so two runs with disjoint ``--algorithms`` can share one file)."""
+    so two runs with disjoint ``--algorithms`` or ``--seeds`` can share one file; ``merge_entry``)."""
     from machine import with_machine
 
-    others: dict[str, Any] = {}
+    algorithms = dict(own)
     if merge and path.exists():
         previous = json.loads(path.read_text())
         if same_budget(previous, results):
-            others = {k: v for k, v in previous.get("algorithms", {}).items() if k not in own}
-    algorithms = {**others, **own}
+            rng = np.random.default_rng(0)
+            for name, entry in previous.get("algorithms", {}).items():
+                algorithms[name] = merge_entry(entry, own[name], rng) if name in own else entry
     out = {**results, "algorithms": {a: algorithms[a] for a in ALGORITHMS if a in algorithms}}
+    seeds = {s for e in out["algorithms"].values() for r in e["results"].values() for s in
+             (row["seed"] for row in r["per_seed"])}
+    out["seeds"] = sorted(seeds | set(results["seeds"]))
     out["algorithms_missing"] = [a for a in ALGORITHMS if a not in algorithms]
     out["wall_s"] = round(sum(e["wall_s"] for e in out["algorithms"].values()), 1)  # the algorithms' sum
     out = with_machine(out)
