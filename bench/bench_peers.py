@@ -703,9 +703,15 @@ def merge_entry(previous: dict[str, Any], own: dict[str, Any], rng: np.random.Ge
         rows.update({r["seed"]: r for r in own["results"].get(key, {}).get("per_seed", [])})
         merged = [rows[seed] for seed in sorted(rows)]
         results[key] = {**summarize_runs(merged, rng), "per_seed": merged}
-    kept_previous = len(runs) > len(own["runs"])
-    wall_s = own.get("wall_s", 0.0) + (previous.get("wall_s", 0.0) if kept_previous else 0.0)
-    return {**own, "runs": runs, "results": results, "wall_s": round(wall_s, 1)}
+    parts = [part for part in wall_parts(previous) if not set(part["seeds"]) & mine] + wall_parts(own)
+    return {**own, "runs": runs, "results": results, "wall_s_parts": parts,
+            "wall_s": round(sum(part["wall_s"] for part in parts), 1)}
+
+
+def wall_parts(entry: dict[str, Any]) -> list[dict[str, Any]]:
+    """The wall time of each run an entry was merged from, with the seeds it ran."""
+    seeds = sorted(set().union(*(run_seeds(r) for r in entry["runs"])))
+    return entry.get("wall_s_parts") or [{"seeds": seeds, "wall_s": entry.get("wall_s", 0.0)}]
 
 
 def write_results(path: Path, results: dict[str, Any], own: dict[str, Any], merge: bool) -> dict[str, Any]:

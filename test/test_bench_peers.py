@@ -54,6 +54,8 @@ def test_merge_adds_seeds_and_a_rerun_seed_replaces_its_rows(tmp_path):
     f = ppo["results"]["w_5_5"]["fraction_of_clairvoyant"]
     assert f["per_seed"] == [0.9, 0.91, 0.92] and abs(f["mean"] - 0.91) < 1e-12 and f["worst"] == 0.9
     assert ppo["wall_s"] == 30.0
+    # the same run writing again (after its next algorithm) counts its own time once
+    assert bench.write_results(path, *run([102]), merge=True)["algorithms"]["ppo"]["wall_s"] == 30.0
     # seed 101 again, better: its row replaces the old one
     out = bench.write_results(path, *run([101], offset=0.05), merge=True)
     assert out["algorithms"]["ppo"]["results"]["w_5_5"]["fraction_of_clairvoyant"]["per_seed"] == [0.9, 0.96, 0.92]
