@@ -689,13 +689,17 @@ def run_seeds(run: dict[str, Any]) -> set[int]:
     return set(run["seeds"]) if "seeds" in run else {run["seed"]}
 
 
+def entry_seeds(entry: dict[str, Any]) -> set[int]:
+    return set().union(*(run_seeds(r) for r in entry["runs"]))
+
+
 def merge_entry(previous: dict[str, Any], own: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
     """One algorithm's seeds from two runs: this run's seeds replace the same seeds of ``previous``; the
     summaries are recomputed over all. Another configuration of the algorithm (``settings``) replaces
     ``previous`` whole."""
     if previous.get("settings") != own.get("settings"):
         return own
-    mine = set().union(*(run_seeds(r) for r in own["runs"]))
+    mine = entry_seeds(own)
     runs = [r for r in previous["runs"] if not run_seeds(r) & mine] + own["runs"]
     results = {}
     for key in dict.fromkeys([*previous["results"], *own["results"]]):
@@ -710,8 +714,7 @@ def merge_entry(previous: dict[str, Any], own: dict[str, Any], rng: np.random.Ge
 
 def wall_parts(entry: dict[str, Any]) -> list[dict[str, Any]]:
     """The wall time of each run an entry was merged from, with the seeds it ran."""
-    seeds = sorted(set().union(*(run_seeds(r) for r in entry["runs"])))
-    return entry.get("wall_s_parts") or [{"seeds": seeds, "wall_s": entry.get("wall_s", 0.0)}]
+    return entry.get("wall_s_parts") or [{"seeds": sorted(entry_seeds(entry)), "wall_s": entry.get("wall_s", 0.0)}]
 
 
 def write_results(path: Path, results: dict[str, Any], own: dict[str, Any], merge: bool) -> dict[str, Any]:
@@ -727,9 +730,7 @@ def write_results(path: Path, results: dict[str, Any], own: dict[str, Any], merg
             for name, entry in previous.get("algorithms", {}).items():
                 algorithms[name] = merge_entry(entry, own[name], rng) if name in own else entry
     out = {**results, "algorithms": {a: algorithms[a] for a in ALGORITHMS if a in algorithms}}
-    seeds = {s for e in out["algorithms"].values() for r in e["results"].values() for s in
-             (row["seed"] for row in r["per_seed"])}
-    out["seeds"] = sorted(seeds | set(results["seeds"]))
+    out["seeds"] = sorted(set().union(*(entry_seeds(e) for e in out["algorithms"].values())))
     out["algorithms_missing"] = [a for a in ALGORITHMS if a not in algorithms]
     out["wall_s"] = round(sum(e["wall_s"] for e in out["algorithms"].values()), 1)  # the algorithms' sum
     out = with_machine(out)
