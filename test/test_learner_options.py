@@ -1,5 +1,8 @@
 """Learner settings beyond the paper's: the history state, data input scaling, warm starts, target
 clipping, and the paper preset the study pins."""
+import os
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -126,6 +129,15 @@ def test_history_state_batch_equals_each_learner_alone():
         alone.retrain()
         for t in range(5):
             assert torch.equal(alone.models.thetas[t][0], batch.models.thetas[t][j])
+
+
+def test_importing_the_package_turns_on_mkls_reproducible_mode_and_keeps_a_callers_choice():
+    probe = "import morl_control, os; print(os.environ['MKL_CBWR'])"
+    env = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
+    for preset, expected in ((None, "AUTO"), ("AVX2", "AVX2")):
+        run_env = env if preset is None else {**env, "MKL_CBWR": preset}
+        out = subprocess.run([sys.executable, "-c", probe], env=run_env, capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == expected
 
 
 def test_ensemble_q_is_the_mean_of_independently_initialized_members():

@@ -57,13 +57,25 @@ def test_batched_fit_equals_each_learner_fitted_alone():
     settings = LbfgsSettings(max_iter=60)
     batch = fit_lbfgs_batched(SPEC, theta0, x, y, mask, settings)
     for j in range(k):
-        n_j = int(mask[j].sum())
-        alone = fit_lbfgs_batched(SPEC, theta0[j:j + 1], x[j:j + 1, :n_j], y[j:j + 1, :n_j], mask[j:j + 1, :n_j],
-                                  settings)
+        alone = fit_lbfgs_batched(SPEC, theta0[j:j + 1], x[j:j + 1], y[j:j + 1], mask[j:j + 1], settings)
         assert int(alone.iterations[0]) == int(batch.iterations[j])
-        torch.testing.assert_close(alone.theta[0], batch.theta[j], rtol=1e-4, atol=1e-5)
-        torch.testing.assert_close(forward(SPEC, alone.theta, x[j:j + 1]),
-                                   forward(SPEC, batch.theta[j:j + 1], x[j:j + 1]), rtol=1e-4, atol=1e-5)
+        assert torch.equal(alone.theta[0], batch.theta[j])  # bitwise on one thread (decisions L5)
+
+
+def test_padding_rows_change_a_fit_by_rounding_only():
+    k, n = 4, 300
+    x, y = regression_problem(k, n)
+    mask = torch.ones(k, n)
+    mask[2, 200:] = 0.0
+    theta0 = init_parameters(SPEC, [np.random.default_rng(i) for i in range(k)])
+    # few steps: float32 rounding differences grow chaotically over many L-BFGS steps
+    settings = LbfgsSettings(max_iter=10)
+    padded = fit_lbfgs_batched(SPEC, theta0, x, y, mask, settings)
+    unpadded = fit_lbfgs_batched(SPEC, theta0[2:3], x[2:3, :200], y[2:3, :200], mask[2:3, :200], settings)
+    assert int(unpadded.iterations[0]) == int(padded.iterations[2])
+    torch.testing.assert_close(unpadded.theta[0], padded.theta[2], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(forward(SPEC, unpadded.theta, x[2:3]), forward(SPEC, padded.theta[2:3], x[2:3]),
+                               rtol=1e-4, atol=1e-5)
 
 
 def test_fit_reaches_low_loss_like_torch_lbfgs_reference():
