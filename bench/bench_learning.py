@@ -3,19 +3,21 @@
 For every learner configuration (default: the learner's defaults and the paper preset), every friction
 spread and every weight, ``--seeds`` learners train ``--episodes`` episodes each; all learners of all
 configurations run in lockstep on one vectorized simulator, and learner j of every configuration meets
-the same friction values (common random numbers). Each learner's greedy policy is then evaluated on
-``--eval-episodes`` fresh episodes (``evaluate_greedy``; the same friction values for every learner of a
-spread). Reported per configuration, spread and weight: worst, mean and a bootstrap 95 % CI over seeds
-of the greedy H as fractions of the clairvoyant oracle and of the best open-loop schedule; the feedback
-gain, (H - open loop) / (Bayes feedback - open loop), where the Bayes feedback policy of
-``sim_node.solution_space`` beats open loop by more than 1 %; and the distinct schedules the policy
-plays at each friction level. Zero-shot reconfiguration (part ``zero_shot``): learners of the
-weight-conditioned, relabelled and MORL variants trained at w = (5, 5) switch to weights never trained
-on (w_thickness 2.5 and 6.5) and are evaluated at once, as fractions of the oracle for the new weights.
+the same friction values (common random numbers). With ``--jobs`` > 1 each configuration and spread runs
+in a process of its own: learner j of every configuration then also meets the same measurement noise, and
+a configuration's figures do not depend on which others ran beside it. Each learner's greedy policy is
+then evaluated on ``--eval-episodes`` fresh episodes (``evaluate_greedy``; the same friction values for
+every learner of a spread). Reported per configuration, spread and weight: worst, mean and a bootstrap 95
+% CI over seeds of the greedy H as fractions of the clairvoyant oracle and of the best open-loop
+schedule; the feedback gain, (H - open loop) / (Bayes feedback - open loop), where the Bayes feedback
+policy of ``sim_node.solution_space`` beats open loop by more than 1 %; and the distinct schedules the
+policy plays at each friction level. Zero-shot reconfiguration (part ``zero_shot``): learners of the
+weight-conditioned, relabelled and MORL variants trained at w = (5, 5) switch to weights never trained on
+(w_thickness 2.5 and 6.5) and are evaluated at once, as fractions of the oracle for the new weights.
 
     nice -n 10 python bench/bench_learning.py                  # both parts, the full grid
     nice -n 10 python bench/bench_learning.py --parts grid     # the parts run as separate processes too
-    nice -n 10 python bench/bench_learning.py --parts grid --jobs 2   # one process per friction spread
+    nice -n 10 python bench/bench_learning.py --parts grid --jobs 2   # one process per configuration and spread
     python bench/bench_learning.py --seeds 2 --episodes 200 --weights 8,2 --frictions beta_3_15 --parts grid
 
 Writes bench/results/learning.json (part ``grid``, ``--out``) and bench/results/learning_zero_shot.json
@@ -266,7 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="process config YAML the learners train and are judged on (default: the default "
                              "process); the friction spread replaces its friction distribution")
     parser.add_argument("--jobs", type=int, default=1,
-                        help="grid: processes, one friction spread each (the spreads share no learner)")
+                        help="grid: processes, one configuration and friction spread each")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--zero-shot-out", type=Path, default=ZERO_SHOT_RESULTS)
     args = parser.parse_args(argv)
@@ -319,15 +321,17 @@ def write(path: Path, results: dict[str, Any], log) -> None:
 
 
 def run_grid_jobs(args, configs: dict[str, dict], common: dict[str, Any], log) -> dict[str, Any]:
-    """The grid, its friction spreads in up to ``--jobs`` processes, merged into one result."""
-    if args.jobs <= 1 or len(args.frictions) == 1:
+    """The grid, one piece per configuration and friction spread in up to ``--jobs`` processes, merged."""
+    pieces = [(name, f) for name in configs for f in args.frictions]
+    if args.jobs <= 1 or len(pieces) == 1:
         return run_grid(args, configs, common, log)
     start = time.perf_counter()
-    spread_args = [argparse.Namespace(**{**vars(args), "frictions": [f]}) for f in args.frictions]
-    with ProcessPoolExecutor(min(args.jobs, len(spread_args)), mp_context=multiprocessing.get_context("spawn"),
+    piece_args = [argparse.Namespace(**{**vars(args), "frictions": [f]}) for _, f in pieces]
+    piece_configs = [{name: configs[name]} for name, _ in pieces]
+    with ProcessPoolExecutor(min(args.jobs, len(pieces)), mp_context=multiprocessing.get_context("spawn"),
                              initializer=torch.set_num_threads, initargs=(1,)) as pool:
-        parts = list(pool.map(run_grid, spread_args, [configs] * len(spread_args), [common] * len(spread_args),
-                              [print_flush] * len(spread_args)))
+        parts = list(pool.map(run_grid, piece_args, piece_configs, [common] * len(pieces),
+                              [print_flush] * len(pieces)))
     merged = {**parts[0], "frictions": {f: FRICTIONS[f] for f in args.frictions}, "fit_s": {},
               "results": {name: {} for name in configs}, "jobs": args.jobs}
     for part in parts:

@@ -42,6 +42,18 @@ def test_a_small_grid_on_a_named_process_records_it(tmp_path, capsys):
     assert "missing.yaml" in capsys.readouterr().err
 
 
+def test_with_jobs_each_configuration_gets_the_figures_of_a_run_of_its_own(tmp_path):
+    bench = _bench()
+    small = ["--seeds", "2", "--episodes", "50", "--eval-episodes", "20", "--weights", "8,2", "--frictions",
+             "beta_1_75_5", "--parts", "grid"]
+    together, alone = tmp_path / "together.json", tmp_path / "alone.json"
+    assert bench.main(small + ["--configs", "paper", "default", "--jobs", "2", "--out", str(together)]) == 0
+    assert bench.main(small + ["--configs", "default", "--out", str(alone)]) == 0
+    both, own = json.loads(together.read_text()), json.loads(alone.read_text())
+    assert set(both["results"]) == {"default", "paper"}
+    assert both["results"]["default"] == own["results"]["default"]
+
+
 def test_the_shortfall_is_placed_at_the_friction_levels_where_it_arises():
     import numpy as np
 
