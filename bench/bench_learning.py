@@ -7,8 +7,8 @@ the same friction values (common random numbers). With ``--jobs`` > 1 each confi
 in a process of its own: learner j of every configuration then also meets the same measurement noise, and
 a configuration's figures do not depend on which others ran beside it. Each learner's greedy policy is
 then evaluated on ``--eval-episodes`` fresh episodes (``evaluate_greedy``; the same friction values for
-every learner of a spread). Reported per configuration, spread and weight: worst, mean and a bootstrap 95
-% CI over seeds of the greedy H as fractions of the clairvoyant oracle and of the best open-loop
+every learner of a spread). Reported per configuration, spread and weight: worst, mean and a bootstrap
+95 % CI over seeds of the greedy H as fractions of the clairvoyant oracle and of the best open-loop
 schedule; the feedback gain, (H - open loop) / (Bayes feedback - open loop), where the Bayes feedback
 policy of ``sim_node.solution_space`` beats open loop by more than 1 %; and the distinct schedules the
 policy plays at each friction level. Zero-shot reconfiguration (part ``zero_shot``): learners of the
@@ -57,7 +57,8 @@ PARTS = ("grid", "zero_shot")
 # beta_3_15 is the default process's; beta_1_75_5 the wider spread of the authors' published environment.
 FRICTIONS = {"beta_3_15": {"alpha": 3.0, "beta": 15.0}, "beta_1_75_5": {"alpha": 1.75, "beta": 5.0}}
 WEIGHTS = ((9.0, 1.0), (8.0, 2.0), (5.0, 5.0), (2.0, 8.0))
-CONFIGS = {"default": {}, "paper": {"preset": "paper"}, "action_input_bhf": {"action_input": "bhf"}}
+CONFIGS = {"default": {}, "paper": {"preset": "paper"}, "action_input_bhf": {"action_input": "bhf"},
+           "exploration_bonus_1": {"exploration_bonus": 1.0}, "exploration_bonus_3": {"exploration_bonus": 3.0}}
 ZERO_SHOT_TRAIN = (5.0, 5.0)
 ZERO_SHOT_WEIGHTS = ((7.5, 2.5), (3.5, 6.5))
 ZERO_SHOT_VARIANTS = ("weight_conditioned", "relabelled", "morl")

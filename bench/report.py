@@ -114,6 +114,9 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
     # these runs' "default" fed the BHF: their recorded configs name no action_input
     "learning_handfit": learning_rows({"default": BHF_INPUT, "paper": "paper preset"}),
     "learning_exploration": learning_rows({"default": BHF_INPUT, "epsilon0_0.3": f"{BHF_INPUT} and epsilon0 0.3"}),
+    "learning_exploration_bonus": learning_rows({"default": "defaults",
+                                                 "exploration_bonus_1": "defaults and exploration_bonus 1",
+                                                 "exploration_bonus_3": "defaults and exploration_bonus 3"}),
     "study": [
         ("batched L-BFGS against the autograd fit, K = 32, N = 1000", _get("training_K32_N1000.speedup"), "x"),
         ("batched L-BFGS, executed share of 1-thread matmul FLOP/s", _get("training_fraction_of_matmul_1_thread"), ""),

@@ -23,6 +23,7 @@ epsilon_index: task           # task: i restarts at each reconfiguration | globa
 random_ties: true             # break exact ties of the explorative policy at random (learner RNG)
 reward_scale: 10.0            # targets are divided by this before fitting (rewards lie in [0, 10])
 ensemble: 3                   # networks per stage from independent inits, Q = their mean (paper: 1)
+exploration_bonus: 0.0        # optimism b: explorative choices by H(mean + b std of the members' Q); 0 = off
 target_clip: false            # clip targets to [0, reward_scale]
 warm_start: true              # each fit starts from the installed networks (paper: from scratch)
 weight_grid:                  # weights the weight-conditioned variant relabels D over (w_infeed, w_thickness)

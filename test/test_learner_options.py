@@ -156,6 +156,40 @@ def test_ensemble_q_is_the_mean_of_independently_initialized_members():
     np.testing.assert_allclose(q.reshape(28, 2), each.mean(0), rtol=1e-6, atol=1e-9)
 
 
+def test_exploration_bonus_makes_explorative_choices_optimistic_where_members_disagree():
+    bonus = 3.0
+    config = paper_with(state="history", input_scaling="data", ensemble=3, retrain_every=30, epsilon0=0.0,
+                        exploration_bonus=bonus, **SMALL)
+    learner = fitted_offline(config, episodes=30)
+    spec = learner._specs[4]
+    members = learner.models.thetas[4].view(3, spec.member.n_params)
+    obs, _, _ = learner.dataset(0)
+    w = np.array([5.0, 5.0])
+    explorative, greedy, optimistic = [], [], []
+    for e in range(len(obs)):
+        for t in range(5):
+            decision = learner.act(t, obs[e, t][None])
+        explorative.append(int(decision.actions[0]))
+        greedy.append(int(learner.greedy_actions(4, obs[e, :5][None, None])[0, 0]))
+        history = obs[None, e:e + 1, :5]
+        x = learner._inputs(learner._stage_states(learner.normalizer(history), 4)[:, :, None].repeat(7, 2),
+                            np.broadcast_to(np.arange(7), (1, 1, 7)), None).reshape(1, 7, -1)
+        each = forward(spec.member, members, x.expand(3, -1, -1)).double().numpy() * 10.0  # (3, 7, 2)
+        optimistic.append(int(np.argmax(harmonic_mean(each.mean(0) + bonus * each.std(0), w))))
+        np.testing.assert_allclose(decision.q_tables[0], each.mean(0), rtol=1e-6, atol=1e-9)  # reported Q: the mean
+    assert explorative == optimistic
+    assert explorative != greedy  # the members disagree somewhere, and the goal policy ignores it
+
+
+def test_exploration_bonus_is_checked():
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="exploration_bonus"):
+            LearnerConfig(exploration_bonus=bad)
+    with pytest.raises(ConfigError, match="ensemble"):
+        LearnerConfig(exploration_bonus=1.0, ensemble=1)
+    assert LearnerConfig.paper().exploration_bonus == 0.0
+
+
 def test_ensemble_learners_in_a_batch_equal_each_learner_alone():
     config = LearnerConfig(ensemble=2, hidden_layers=((5,), (5, 5), (10, 10), (10, 10), (10, 10)),
                            lbfgs=LbfgsSettings(max_iter=20))  # the defaults: history, data scaling, warm start

@@ -92,6 +92,8 @@ class LearnerConfig:
     random_ties: bool = True
     reward_scale: float = 10.0
     ensemble: int = 3  # networks per stage, fitted from independent inits; Q is their mean
+    # explorative choices score f(mean + bonus * spread of the members' Q, w): optimism where they disagree
+    exploration_bonus: float = 0.0
     target_clip: bool = False  # clip fit targets to the reward range [0, reward_scale]
     warm_start: bool = True  # start each fit from the installed networks instead of a fresh init
     weight_grid: tuple[tuple[float, float], ...] = tuple((10.0 - k, float(k)) for k in range(1, 10))
@@ -119,6 +121,11 @@ class LearnerConfig:
             raise ConfigError(f"learner config 'learning_rate' must lie in (0, 1], got {self.learning_rate}")
         if not 0.0 <= self.discount <= 1.0:
             raise ConfigError(f"learner config 'discount' must lie in [0, 1], got {self.discount}")
+        if not (np.isfinite(self.exploration_bonus) and self.exploration_bonus >= 0.0):
+            raise ConfigError(f"learner config 'exploration_bonus' must be finite and >= 0, "
+                              f"got {self.exploration_bonus}")
+        if self.exploration_bonus > 0.0 and self.ensemble < 2:
+            raise ConfigError("learner config 'exploration_bonus' > 0 needs 'ensemble' >= 2 (the members' spread)")
         try:
             _ = self.exploration  # its own checks raise
             validate_weights(np.asarray(self.weight_grid, dtype=float))
@@ -230,7 +237,7 @@ PAPER_SETTINGS: dict[str, Any] = dict(
     input_scaling="range", action_input="bhf", hidden_layers=((5,), (10, 10), (50, 50), (50, 50), (50, 50)),
     retrain_every=50,
     learning_rate=0.7, discount=1.0, epsilon0=0.1, epsilon_decay=1e-3, epsilon_index="task", random_ties=True,
-    reward_scale=10.0, ensemble=1, target_clip=False, warm_start=False,
+    reward_scale=10.0, ensemble=1, exploration_bonus=0.0, target_clip=False, warm_start=False,
     lbfgs=LbfgsSettings(max_iter=50, history_size=10, tolerance_grad=1e-6, tolerance_change=1e-9,
                         max_line_search=10, armijo_c1=1e-4))
 PRESETS = {"paper": "paper"}  # preset name -> LearnerConfig class method
@@ -594,8 +601,10 @@ class BatchedMorlNfq:
         return torch.as_tensor(np.concatenate(parts, axis=-1), dtype=DTYPE)
 
     def _predict(self, models: StageModels, stage: int, x: torch.Tensor,
-                 learners: slice = slice(None)) -> np.ndarray:
+                 learners: slice = slice(None), optimism: float = 0.0) -> np.ndarray:
         """Q values in reward units for inputs x (k, M, n_inputs) of ``learners``; zero for untrained ones.
+
+        With ``optimism`` > 0: the members' mean plus ``optimism`` times their standard deviation.
 
         Runs in groups of learners of at most ``PREDICT_GROUP_ROWS`` input rows (memory and cache;
         a learner's outputs do not depend on its group).
@@ -612,12 +621,16 @@ class BatchedMorlNfq:
                 theta = thetas[part].reshape(-1, spec.member.n_params)  # (k' * members, P)
                 inputs = x[part] if members == 1 else x[part].repeat_interleave(members, 0)
                 q = forward(spec.member, theta, inputs).double()
-                out[part] = q.view(-1, members, m, spec.n_outputs).mean(1).numpy()
+                q = q.view(-1, members, m, spec.n_outputs)
+                value = q.mean(1)
+                if optimism > 0.0:
+                    value = value + optimism * q.std(1, correction=0)
+                out[part] = value.numpy()
         out *= self.config.reward_scale
         return np.where(trained[:, None, None], out, 0.0)
 
     def _q_all_actions(self, models: StageModels, stage: int, states: np.ndarray,
-                       weights: np.ndarray | None) -> np.ndarray:
+                       weights: np.ndarray | None, optimism: float = 0.0) -> np.ndarray:
         """Q_t for every action: normalized states (K, M, state size) -> (K, M, 7, n_outputs).
 
         Inputs are built and evaluated per group of learners (the 7-fold inputs of a retraining's
@@ -634,7 +647,7 @@ class BatchedMorlNfq:
             w = None if weights is None else np.broadcast_to(weights[part, :, None, :],
                                                              (kk, m, N_ACTIONS, N_OBJECTIVES))
             x = self._inputs(s, a, w).reshape(kk, m * N_ACTIONS, -1)
-            out[part] = self._predict(models, stage, x, part).reshape(kk, m, N_ACTIONS, -1)
+            out[part] = self._predict(models, stage, x, part, optimism).reshape(kk, m, N_ACTIONS, -1)
         return out
 
     def _scores(self, q: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -689,12 +702,16 @@ class BatchedMorlNfq:
         models, weights = self.models, self.weights.copy()
         with _ThreadLimit(self.config.torch_threads):
             q = self._q_all_actions(models, stage, states[:, None, :], weights[:, None, :])[:, 0]
+            bonus = self.config.exploration_bonus
+            q_explore = q if bonus == 0.0 else self._q_all_actions(
+                models, stage, states[:, None, :], weights[:, None, :], bonus)[:, 0]
         scores = self._scores(q, weights[:, None, :])
+        explore_scores = scores if bonus == 0.0 else self._scores(q_explore, weights[:, None, :])
         eps = self.epsilon()
         actions = np.empty(self.n_learners, dtype=np.int64)
         explored = np.empty(self.n_learners, dtype=bool)
         for k, rng in enumerate(self.act_rngs):
-            a, e = epsilon_greedy(scores[k], eps[k], rng, self.config.random_ties)
+            a, e = epsilon_greedy(explore_scores[k], eps[k], rng, self.config.random_ties)
             actions[k], explored[k] = a, e
         rows = np.arange(self.n_learners)
         return BatchDecision(actions, q[rows, actions], scores[rows, actions], eps, explored, q)
