@@ -58,7 +58,12 @@ PARTS = ("grid", "zero_shot")
 FRICTIONS = {"beta_3_15": {"alpha": 3.0, "beta": 15.0}, "beta_1_75_5": {"alpha": 1.75, "beta": 5.0}}
 WEIGHTS = ((9.0, 1.0), (8.0, 2.0), (5.0, 5.0), (2.0, 8.0))
 CONFIGS = {"default": {}, "paper": {"preset": "paper"}, "action_input_bhf": {"action_input": "bhf"},
-           "exploration_bonus_1": {"exploration_bonus": 1.0}, "exploration_bonus_3": {"exploration_bonus": 3.0}}
+           "exploration_bonus_1": {"exploration_bonus": 1.0}, "exploration_bonus_3": {"exploration_bonus": 3.0},
+           "lbfgs_75": {"lbfgs": {"max_iter": 75}}, "lbfgs_400": {"lbfgs": {"max_iter": 400}},
+           "ensemble_5": {"ensemble": 5},
+           "late_nets_100_ensemble_5": {"ensemble": 5, "hidden_layers": [[5], [10, 10], [50, 50], [100, 100],
+                                                                          [100, 100]]},
+           "retrain_every_25": {"retrain_every": 25}, "learning_rate_1": {"learning_rate": 1.0}}
 ZERO_SHOT_TRAIN = (5.0, 5.0)
 ZERO_SHOT_WEIGHTS = ((7.5, 2.5), (3.5, 6.5))
 ZERO_SHOT_VARIANTS = ("weight_conditioned", "relabelled", "morl")
