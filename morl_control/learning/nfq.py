@@ -601,10 +601,11 @@ class BatchedMorlNfq:
         return torch.as_tensor(np.concatenate(parts, axis=-1), dtype=DTYPE)
 
     def _predict(self, models: StageModels, stage: int, x: torch.Tensor,
-                 learners: slice = slice(None), optimism: float = 0.0) -> np.ndarray:
+                 learners: slice = slice(None), optimism: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
         """Q values in reward units for inputs x (k, M, n_inputs) of ``learners``; zero for untrained ones.
 
-        With ``optimism`` > 0: the members' mean plus ``optimism`` times their standard deviation.
+        Returns the members' mean and, from the same forward pass, the mean plus ``optimism`` times the
+        members' standard deviation (None when ``optimism`` is 0).
 
         Runs in groups of learners of at most ``PREDICT_GROUP_ROWS`` input rows (memory and cache;
         a learner's outputs do not depend on its group).
@@ -615,6 +616,7 @@ class BatchedMorlNfq:
         k, m = x.shape[:2]
         group = max(1, PREDICT_GROUP_ROWS // max(m * members, 1))
         out = np.empty((k, m, spec.n_outputs))
+        optimistic = out if optimism == 0.0 else np.empty_like(out)
         with torch.no_grad():
             for start in range(0, k, group):
                 part = slice(start, start + group)
@@ -622,16 +624,19 @@ class BatchedMorlNfq:
                 inputs = x[part] if members == 1 else x[part].repeat_interleave(members, 0)
                 q = forward(spec.member, theta, inputs).double()
                 q = q.view(-1, members, m, spec.n_outputs)
-                value = q.mean(1)
-                if optimism > 0.0:
-                    value = value + optimism * q.std(1, correction=0)
-                out[part] = value.numpy()
+                out[part] = q.mean(1).numpy()
+                if optimism != 0.0:
+                    optimistic[part] = out[part] + optimism * q.std(1, correction=0).numpy()
+        keep = trained[:, None, None]
         out *= self.config.reward_scale
-        return np.where(trained[:, None, None], out, 0.0)
+        if optimism != 0.0:
+            optimistic *= self.config.reward_scale
+        return np.where(keep, out, 0.0), (np.where(keep, optimistic, 0.0) if optimism != 0.0 else None)
 
     def _q_all_actions(self, models: StageModels, stage: int, states: np.ndarray,
-                       weights: np.ndarray | None, optimism: float = 0.0) -> np.ndarray:
-        """Q_t for every action: normalized states (K, M, state size) -> (K, M, 7, n_outputs).
+                       weights: np.ndarray | None, optimism: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+        """Q_t for every action: normalized states (K, M, state size) -> (K, M, 7, n_outputs), the
+        members' mean and its optimistic version (``_predict``).
 
         Inputs are built and evaluated per group of learners (the 7-fold inputs of a retraining's
         next states would otherwise take gigabytes at K = 100).
@@ -639,6 +644,7 @@ class BatchedMorlNfq:
         k, m = states.shape[:2]
         group = max(1, PREDICT_GROUP_ROWS // max(m * N_ACTIONS, 1))
         out = np.empty((k, m, N_ACTIONS, self.config.n_outputs))
+        optimistic = None if optimism == 0.0 else np.empty_like(out)
         for start in range(0, k, group):
             part = slice(start, min(start + group, k))
             kk = part.stop - part.start
@@ -647,8 +653,11 @@ class BatchedMorlNfq:
             w = None if weights is None else np.broadcast_to(weights[part, :, None, :],
                                                              (kk, m, N_ACTIONS, N_OBJECTIVES))
             x = self._inputs(s, a, w).reshape(kk, m * N_ACTIONS, -1)
-            out[part] = self._predict(models, stage, x, part, optimism).reshape(kk, m, N_ACTIONS, -1)
-        return out
+            mean, high = self._predict(models, stage, x, part, optimism)
+            out[part] = mean.reshape(kk, m, N_ACTIONS, -1)
+            if optimistic is not None and high is not None:
+                optimistic[part] = high.reshape(kk, m, N_ACTIONS, -1)
+        return out, optimistic
 
     def _scores(self, q: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """Scalar value used for action choice: f(Q, w) for vector Q, Q itself for scalar Q."""
@@ -701,12 +710,11 @@ class BatchedMorlNfq:
         states = self._query_states(stage, obs, self._acting_rows, strict=False)
         models, weights = self.models, self.weights.copy()
         with _ThreadLimit(self.config.torch_threads):
-            q = self._q_all_actions(models, stage, states[:, None, :], weights[:, None, :])[:, 0]
             bonus = self.config.exploration_bonus
-            q_explore = q if bonus == 0.0 else self._q_all_actions(
-                models, stage, states[:, None, :], weights[:, None, :], bonus)[:, 0]
+            q_all, q_optimistic = self._q_all_actions(models, stage, states[:, None, :], weights[:, None, :], bonus)
+        q = q_all[:, 0]
         scores = self._scores(q, weights[:, None, :])
-        explore_scores = scores if bonus == 0.0 else self._scores(q_explore, weights[:, None, :])
+        explore_scores = scores if q_optimistic is None else self._scores(q_optimistic[:, 0], weights[:, None, :])
         eps = self.epsilon()
         actions = np.empty(self.n_learners, dtype=np.int64)
         explored = np.empty(self.n_learners, dtype=bool)
@@ -726,7 +734,7 @@ class BatchedMorlNfq:
         states = self._query_states(stage, obs, self._query_rows, strict=True)
         weights = np.broadcast_to(self.weights[:, None, :], (*obs.shape[:2], N_OBJECTIVES))
         with _ThreadLimit(self.config.torch_threads):
-            return self._q_all_actions(self.models, stage, states, weights)
+            return self._q_all_actions(self.models, stage, states, weights)[0]
 
     def greedy_actions(self, stage: int, observations: Any) -> np.ndarray:
         """Goal-policy actions (no exploration, ties to the lowest BHF) for raw rows (K, M, 4) -> (K, M);
@@ -813,7 +821,7 @@ class BatchedMorlNfq:
             s_t = np.broadcast_to(s_now[:, :, None], (k, n, g, s_now.shape[-1]))
             a_t = np.broadcast_to(act[:, :, None, t], (k, n, g))
             x = self._inputs(s_t, a_t, w_ng).reshape(k, n * g, -1)
-            q_old = self._predict(old, t, x).reshape(k, n, g, -1)
+            q_old = self._predict(old, t, x)[0].reshape(k, n, g, -1)
             if cfg.input_scaling == "data":
                 center, spread = _state_moments(s_now, mask_kn)
                 scaled = (s_t - center[:, None, None]) / spread[:, None, None]
@@ -828,7 +836,8 @@ class BatchedMorlNfq:
             else:
                 next_states = np.repeat(self._stage_states(states, t + 1), g, axis=1)  # (K, N*G, d), sample-major
                 assert new_models is not None  # stage t + 1 is fitted before stage t
-                q_next = self._q_all_actions(new_models, t + 1, next_states, w_ng.reshape(k, n * g, N_OBJECTIVES))
+                q_next = self._q_all_actions(new_models, t + 1, next_states,
+                                             w_ng.reshape(k, n * g, N_OBJECTIVES))[0]
                 q_next = q_next.reshape(k, n, g, N_ACTIONS, -1)
                 target = cfg.discount * self._next_value(q_next, w_ng, eps)
             y = (1.0 - cfg.learning_rate) * q_old + cfg.learning_rate * target
