@@ -19,6 +19,7 @@ random_ties: true
 reward_scale: 10.0
 ensemble: 1
 exploration_bonus: 0.0
+pessimism: 0.0
 target_clip: false
 warm_start: false
 lbfgs: {max_iter: 50, history_size: 10, tolerance_grad: 1.0e-06, tolerance_change: 1.0e-09, max_line_search: 10,

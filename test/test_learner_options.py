@@ -190,6 +190,61 @@ def test_exploration_bonus_is_checked():
     assert LearnerConfig.paper().exploration_bonus == 0.0
 
 
+def members_q(learner, history, stage=4):
+    """Each ensemble member's Q for every action (members, episodes, 7, 2), in reward units."""
+    spec = learner._specs[stage]
+    members = learner.models.thetas[stage].view(learner.config.ensemble, spec.member.n_params)
+    m = history.shape[1]
+    x = learner._inputs(learner._stage_states(learner.normalizer(history), stage)[:, :, None].repeat(7, 2),
+                        np.broadcast_to(np.arange(7), (1, m, 7)), None).reshape(1, m * 7, -1)
+    each = forward(spec.member, members, x.expand(learner.config.ensemble, -1, -1)).double().numpy() * 10.0
+    return each.reshape(learner.config.ensemble, m, 7, -1)
+
+
+def test_pessimism_makes_the_goal_policy_cautious_where_members_disagree():
+    pessimism = 3.0
+    config = paper_with(state="history", input_scaling="data", ensemble=3, retrain_every=30, epsilon0=0.0,
+                        pessimism=pessimism, **SMALL)
+    learner = fitted_offline(config, episodes=30)
+    neutral = BatchedMorlNfq(replace(config, pessimism=0.0), 1, (5, 5), seed=2, normalizer=NORMALIZER)
+    neutral.models = learner.models
+    obs, _, _ = learner.dataset(0)
+    w = np.array([5.0, 5.0])
+    history = obs[None, :, :5]
+    each = members_q(learner, history)
+    cautious = np.argmax(harmonic_mean(each.mean(0) - pessimism * each.std(0), w), axis=-1)
+    np.testing.assert_array_equal(learner.greedy_actions(4, history)[0], cautious)
+    np.testing.assert_allclose(learner.q_values(4, history)[0], each.mean(0), rtol=1e-6, atol=1e-9)  # Q: the mean
+    assert not np.array_equal(neutral.greedy_actions(4, history)[0], cautious)  # the members disagree somewhere
+    explorative = []
+    for e in range(len(obs)):
+        for t in range(5):
+            decision = learner.act(t, obs[e, t][None])
+        explorative.append(int(decision.actions[0]))
+    assert explorative == cautious.tolist()  # epsilon 0: the explorative policy is the goal policy
+
+
+def test_pessimism_chooses_the_targets_next_action_and_keeps_the_mean_as_its_value():
+    learner = BatchedMorlNfq(LearnerConfig(ensemble=3, pessimism=2.0), 1, (5, 5), seed=0)
+    rng = np.random.default_rng(4)
+    q_next = rng.uniform(0.0, 10.0, (1, 20, 1, 7, 2))
+    q_low = q_next - rng.uniform(0.0, 10.0, q_next.shape)
+    w = np.full((1, 20, 1, 2), 5.0)
+    chosen = np.argmax(harmonic_mean(q_low, w[:, :, :, None, :]), axis=-1)
+    expected = np.take_along_axis(q_next, chosen[..., None, None], axis=3)[:, :, :, 0]
+    np.testing.assert_array_equal(learner._next_value(q_next, w, np.zeros(1), q_low), expected)
+    assert not np.array_equal(expected, learner._next_value(q_next, w, np.zeros(1)))
+
+
+def test_pessimism_is_checked():
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="pessimism"):
+            LearnerConfig(pessimism=bad)
+    with pytest.raises(ConfigError, match="ensemble"):
+        LearnerConfig(pessimism=1.0, ensemble=1)
+    assert LearnerConfig.paper().pessimism == 0.0
+
+
 def test_ensemble_learners_in_a_batch_equal_each_learner_alone():
     config = LearnerConfig(ensemble=2, hidden_layers=((5,), (5, 5), (10, 10), (10, 10), (10, 10)),
                            lbfgs=LbfgsSettings(max_iter=20))  # the defaults: history, data scaling, warm start

@@ -94,6 +94,8 @@ class LearnerConfig:
     ensemble: int = 3  # networks per stage, fitted from independent inits; Q is their mean
     # explorative choices score f(mean + bonus * spread of the members' Q, w): optimism where they disagree
     exploration_bonus: float = 0.0
+    # the goal policy scores f(mean - pessimism * spread of the members' Q, w): caution where they disagree
+    pessimism: float = 0.0
     target_clip: bool = False  # clip fit targets to the reward range [0, reward_scale]
     warm_start: bool = True  # start each fit from the installed networks instead of a fresh init
     weight_grid: tuple[tuple[float, float], ...] = tuple((10.0 - k, float(k)) for k in range(1, 10))
@@ -126,6 +128,10 @@ class LearnerConfig:
                               f"got {self.exploration_bonus}")
         if self.exploration_bonus > 0.0 and self.ensemble < 2:
             raise ConfigError("learner config 'exploration_bonus' > 0 needs 'ensemble' >= 2 (the members' spread)")
+        if not (np.isfinite(self.pessimism) and self.pessimism >= 0.0):
+            raise ConfigError(f"learner config 'pessimism' must be finite and >= 0, got {self.pessimism}")
+        if self.pessimism > 0.0 and self.ensemble < 2:
+            raise ConfigError("learner config 'pessimism' > 0 needs 'ensemble' >= 2 (the members' spread)")
         try:
             _ = self.exploration  # its own checks raise
             validate_weights(np.asarray(self.weight_grid, dtype=float))
@@ -237,7 +243,7 @@ PAPER_SETTINGS: dict[str, Any] = dict(
     input_scaling="range", action_input="bhf", hidden_layers=((5,), (10, 10), (50, 50), (50, 50), (50, 50)),
     retrain_every=50,
     learning_rate=0.7, discount=1.0, epsilon0=0.1, epsilon_decay=1e-3, epsilon_index="task", random_ties=True,
-    reward_scale=10.0, ensemble=1, exploration_bonus=0.0, target_clip=False, warm_start=False,
+    reward_scale=10.0, ensemble=1, exploration_bonus=0.0, pessimism=0.0, target_clip=False, warm_start=False,
     lbfgs=LbfgsSettings(max_iter=50, history_size=10, tolerance_grad=1e-6, tolerance_change=1e-9,
                         max_line_search=10, armijo_c1=1e-4))
 PRESETS = {"paper": "paper"}  # preset name -> LearnerConfig class method
@@ -601,11 +607,11 @@ class BatchedMorlNfq:
         return torch.as_tensor(np.concatenate(parts, axis=-1), dtype=DTYPE)
 
     def _predict(self, models: StageModels, stage: int, x: torch.Tensor,
-                 learners: slice = slice(None), optimism: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+                 learners: slice = slice(None), shift: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
         """Q values in reward units for inputs x (k, M, n_inputs) of ``learners``; zero for untrained ones.
 
-        Returns the members' mean and, from the same forward pass, the mean plus ``optimism`` times the
-        members' standard deviation (None when ``optimism`` is 0).
+        Returns the members' mean and, from the same forward pass, the mean plus ``shift`` times the
+        members' standard deviation (None when ``shift`` is 0; negative: a pessimistic version).
 
         Runs in groups of learners of at most ``PREDICT_GROUP_ROWS`` input rows (memory and cache;
         a learner's outputs do not depend on its group).
@@ -616,7 +622,7 @@ class BatchedMorlNfq:
         k, m = x.shape[:2]
         group = max(1, PREDICT_GROUP_ROWS // max(m * members, 1))
         out = np.empty((k, m, spec.n_outputs))
-        optimistic = out if optimism == 0.0 else np.empty_like(out)
+        shifted = out if shift == 0.0 else np.empty_like(out)
         with torch.no_grad():
             for start in range(0, k, group):
                 part = slice(start, start + group)
@@ -625,18 +631,18 @@ class BatchedMorlNfq:
                 q = forward(spec.member, theta, inputs).double()
                 q = q.view(-1, members, m, spec.n_outputs)
                 out[part] = q.mean(1).numpy()
-                if optimism != 0.0:
-                    optimistic[part] = out[part] + optimism * q.std(1, correction=0).numpy()
+                if shift != 0.0:
+                    shifted[part] = out[part] + shift * q.std(1, correction=0).numpy()
         keep = trained[:, None, None]
         out *= self.config.reward_scale
-        if optimism != 0.0:
-            optimistic *= self.config.reward_scale
-        return np.where(keep, out, 0.0), (np.where(keep, optimistic, 0.0) if optimism != 0.0 else None)
+        if shift != 0.0:
+            shifted *= self.config.reward_scale
+        return np.where(keep, out, 0.0), (np.where(keep, shifted, 0.0) if shift != 0.0 else None)
 
     def _q_all_actions(self, models: StageModels, stage: int, states: np.ndarray,
-                       weights: np.ndarray | None, optimism: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+                       weights: np.ndarray | None, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
         """Q_t for every action: normalized states (K, M, state size) -> (K, M, 7, n_outputs), the
-        members' mean and its optimistic version (``_predict``).
+        members' mean and its version shifted by ``shift`` spreads (``_predict``).
 
         Inputs are built and evaluated per group of learners (the 7-fold inputs of a retraining's
         next states would otherwise take gigabytes at K = 100).
@@ -644,7 +650,7 @@ class BatchedMorlNfq:
         k, m = states.shape[:2]
         group = max(1, PREDICT_GROUP_ROWS // max(m * N_ACTIONS, 1))
         out = np.empty((k, m, N_ACTIONS, self.config.n_outputs))
-        optimistic = None if optimism == 0.0 else np.empty_like(out)
+        shifted = None if shift == 0.0 else np.empty_like(out)
         for start in range(0, k, group):
             part = slice(start, min(start + group, k))
             kk = part.stop - part.start
@@ -653,11 +659,11 @@ class BatchedMorlNfq:
             w = None if weights is None else np.broadcast_to(weights[part, :, None, :],
                                                              (kk, m, N_ACTIONS, N_OBJECTIVES))
             x = self._inputs(s, a, w).reshape(kk, m * N_ACTIONS, -1)
-            mean, high = self._predict(models, stage, x, part, optimism)
+            mean, shifted_part = self._predict(models, stage, x, part, shift)
             out[part] = mean.reshape(kk, m, N_ACTIONS, -1)
-            if optimistic is not None and high is not None:
-                optimistic[part] = high.reshape(kk, m, N_ACTIONS, -1)
-        return out, optimistic
+            if shifted is not None and shifted_part is not None:
+                shifted[part] = shifted_part.reshape(kk, m, N_ACTIONS, -1)
+        return out, shifted
 
     def _scores(self, q: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """Scalar value used for action choice: f(Q, w) for vector Q, Q itself for scalar Q."""
@@ -710,11 +716,11 @@ class BatchedMorlNfq:
         states = self._query_states(stage, obs, self._acting_rows, strict=False)
         models, weights = self.models, self.weights.copy()
         with _ThreadLimit(self.config.torch_threads):
-            bonus = self.config.exploration_bonus
-            q_all, q_optimistic = self._q_all_actions(models, stage, states[:, None, :], weights[:, None, :], bonus)
+            q_all, q_shifted = self._q_all_actions(models, stage, states[:, None, :], weights[:, None, :],
+                                                   self._explore_shift)
         q = q_all[:, 0]
         scores = self._scores(q, weights[:, None, :])
-        explore_scores = scores if q_optimistic is None else self._scores(q_optimistic[:, 0], weights[:, None, :])
+        explore_scores = scores if q_shifted is None else self._scores(q_shifted[:, 0], weights[:, None, :])
         eps = self.epsilon()
         actions = np.empty(self.n_learners, dtype=np.int64)
         explored = np.empty(self.n_learners, dtype=bool)
@@ -739,8 +745,23 @@ class BatchedMorlNfq:
     def greedy_actions(self, stage: int, observations: Any) -> np.ndarray:
         """Goal-policy actions (no exploration, ties to the lowest BHF) for raw rows (K, M, 4) -> (K, M);
         histories as in ``q_values``."""
-        q = self.q_values(stage, observations)
+        if self.config.pessimism == 0.0:
+            q = self.q_values(stage, observations)
+        else:
+            obs = self._check_stage_observations(stage, observations, 3)
+            states = self._query_states(stage, obs, self._query_rows, strict=True)
+            weights = np.broadcast_to(self.weights[:, None, :], (*obs.shape[:2], N_OBJECTIVES))
+            with _ThreadLimit(self.config.torch_threads):
+                cautious = self._q_all_actions(self.models, stage, states, weights, -self.config.pessimism)[1]
+            assert cautious is not None
+            q = cautious
         return argmax_ties(self._scores(q, self.weights[:, None, None, :]))
+
+    @property
+    def _explore_shift(self) -> float:
+        """Multiple of the members' spread added to their mean for the explorative policy's non-random
+        choices: the exploration bonus where set, else the goal policy's pessimism (negative)."""
+        return self.config.exploration_bonus if self.config.exploration_bonus > 0.0 else -self.config.pessimism
 
     # -- retraining -----------------------------------------------------------------------------
 
@@ -836,10 +857,13 @@ class BatchedMorlNfq:
             else:
                 next_states = np.repeat(self._stage_states(states, t + 1), g, axis=1)  # (K, N*G, d), sample-major
                 assert new_models is not None  # stage t + 1 is fitted before stage t
-                q_next = self._q_all_actions(new_models, t + 1, next_states,
-                                             w_ng.reshape(k, n * g, N_OBJECTIVES))[0]
+                shift = -cfg.pessimism if cfg.update == "off_policy" else 0.0
+                q_next, q_low = self._q_all_actions(new_models, t + 1, next_states,
+                                                    w_ng.reshape(k, n * g, N_OBJECTIVES), shift)
                 q_next = q_next.reshape(k, n, g, N_ACTIONS, -1)
-                target = cfg.discount * self._next_value(q_next, w_ng, eps)
+                if q_low is not None:
+                    q_low = q_low.reshape(k, n, g, N_ACTIONS, -1)
+                target = cfg.discount * self._next_value(q_next, w_ng, eps, q_low)
             y = (1.0 - cfg.learning_rate) * q_old + cfg.learning_rate * target
             if cfg.target_clip:
                 y = np.clip(y, 0.0, cfg.reward_scale)
@@ -874,12 +898,14 @@ class BatchedMorlNfq:
         assert new_models is not None
         return new_models
 
-    def _next_value(self, q_next: np.ndarray, w_ng: np.ndarray, eps: np.ndarray) -> np.ndarray:
-        """Bootstrap value from Q_t+1(s', a') (K, N, G, 7, out) -> (K, N, G, out)."""
+    def _next_value(self, q_next: np.ndarray, w_ng: np.ndarray, eps: np.ndarray,
+                    q_choice: np.ndarray | None = None) -> np.ndarray:
+        """Bootstrap value from Q_t+1(s', a') (K, N, G, 7, out) -> (K, N, G, out); a' is chosen on
+        ``q_choice`` (the goal policy's pessimistic scores) where given, its value is the members' mean."""
         cfg = self.config
         if cfg.update == "off_policy" and cfg.vector_q and cfg.off_policy_max == "componentwise":
             return q_next.max(axis=3)
-        scores = self._scores(q_next, w_ng[:, :, :, None, :])  # (K, N, G, 7)
+        scores = self._scores(q_next if q_choice is None else q_choice, w_ng[:, :, :, None, :])  # (K, N, G, 7)
         if cfg.update == "off_policy":
             chosen = argmax_ties(scores)
         else:
