@@ -119,6 +119,8 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
                                                  "exploration_bonus_3": "defaults and exploration_bonus 3"}),
     "learning_learning_rate_1": learning_rows({"default": "defaults",
                                                "learning_rate_1": "defaults and learning_rate 1"}),
+    "learning_pessimism": learning_rows({f"pessimism_{p}": f"defaults and pessimism {p.replace('_', '.')}"
+                                         for p in ("0_5", "1", "2")}),
     "learning_wide_9_1": learning_rows({"default": "defaults", "lbfgs_75": "defaults and 75 L-BFGS steps",
                                         "lbfgs_400": "defaults and 400 L-BFGS steps",
                                         "ensemble_5": "defaults and ensembles of 5",
