@@ -119,6 +119,7 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
                                                  "exploration_bonus_3": "defaults and exploration_bonus 3"}),
     "learning_learning_rate_1": learning_rows({"default": "defaults",
                                                "learning_rate_1": "defaults and learning_rate 1"}),
+    "learning_learning_rate_0_85": learning_rows({"learning_rate_0_85": "defaults and learning_rate 0.85"}),
     "learning_pessimism": learning_rows({f"pessimism_{p}": f"defaults and pessimism {p.replace('_', '.')}"
                                          for p in ("0_5", "1", "2")}),
     "learning_wide_9_1": learning_rows({"default": "defaults", "lbfgs_75": "defaults and 75 L-BFGS steps",
