@@ -326,10 +326,15 @@ def test_agent_refuses_to_start_from_a_tampered_checkpoint_and_keeps_it(ros_cont
     from morl_control.ros.agent_node import AgentNode
 
     _, original = checkpoint_bytes
-    bad = bytearray(original)
-    bad[len(bad) // 2] ^= 0xFF
     path = tmp_path / "agent.pt"
-    path.write_bytes(bytes(bad))
+    for position in range(len(original) // 2, len(original)):  # the first flip from the middle that changes content
+        bad = bytearray(original)
+        bad[position] ^= 0xFF
+        path.write_bytes(bytes(bad))
+        try:
+            load_checkpoint(path)
+        except CheckpointError:
+            break  # a zip's padding and alignment bytes load unchanged; this byte is content
     with pytest.raises(CheckpointError):
         AgentNode(context=ros_context, parameter_overrides=[
             Parameter("checkpoint_path", value=str(path)), Parameter("log_path", value=str(tmp_path / "x.mcap"))])
