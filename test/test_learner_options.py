@@ -181,13 +181,14 @@ def test_exploration_bonus_makes_explorative_choices_optimistic_where_members_di
     assert explorative != greedy  # the members disagree somewhere, and the goal policy ignores it
 
 
-def test_exploration_bonus_is_checked():
+@pytest.mark.parametrize("key", ["exploration_bonus", "pessimism"])
+def test_spread_multiples_are_checked(key):
     for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(ConfigError, match="exploration_bonus"):
-            LearnerConfig(exploration_bonus=bad)
+        with pytest.raises(ConfigError, match=key):
+            LearnerConfig(**{key: bad})
     with pytest.raises(ConfigError, match="ensemble"):
-        LearnerConfig(exploration_bonus=1.0, ensemble=1)
-    assert LearnerConfig.paper().exploration_bonus == 0.0
+        LearnerConfig(**{key: 1.0}, ensemble=1)
+    assert getattr(LearnerConfig.paper(), key) == 0.0
 
 
 def members_q(learner, history, stage=4):
@@ -234,15 +235,6 @@ def test_pessimism_chooses_the_targets_next_action_and_keeps_the_mean_as_its_val
     expected = np.take_along_axis(q_next, chosen[..., None, None], axis=3)[:, :, :, 0]
     np.testing.assert_array_equal(learner._next_value(q_next, w, np.zeros(1), q_low), expected)
     assert not np.array_equal(expected, learner._next_value(q_next, w, np.zeros(1)))
-
-
-def test_pessimism_is_checked():
-    for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(ConfigError, match="pessimism"):
-            LearnerConfig(pessimism=bad)
-    with pytest.raises(ConfigError, match="ensemble"):
-        LearnerConfig(pessimism=1.0, ensemble=1)
-    assert LearnerConfig.paper().pessimism == 0.0
 
 
 def test_ensemble_learners_in_a_batch_equal_each_learner_alone():

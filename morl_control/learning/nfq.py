@@ -123,15 +123,12 @@ class LearnerConfig:
             raise ConfigError(f"learner config 'learning_rate' must lie in (0, 1], got {self.learning_rate}")
         if not 0.0 <= self.discount <= 1.0:
             raise ConfigError(f"learner config 'discount' must lie in [0, 1], got {self.discount}")
-        if not (np.isfinite(self.exploration_bonus) and self.exploration_bonus >= 0.0):
-            raise ConfigError(f"learner config 'exploration_bonus' must be finite and >= 0, "
-                              f"got {self.exploration_bonus}")
-        if self.exploration_bonus > 0.0 and self.ensemble < 2:
-            raise ConfigError("learner config 'exploration_bonus' > 0 needs 'ensemble' >= 2 (the members' spread)")
-        if not (np.isfinite(self.pessimism) and self.pessimism >= 0.0):
-            raise ConfigError(f"learner config 'pessimism' must be finite and >= 0, got {self.pessimism}")
-        if self.pessimism > 0.0 and self.ensemble < 2:
-            raise ConfigError("learner config 'pessimism' > 0 needs 'ensemble' >= 2 (the members' spread)")
+        for key in ("exploration_bonus", "pessimism"):  # multiples of the ensemble members' spread
+            value = getattr(self, key)
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"learner config {key!r} must be finite and >= 0, got {value}")
+            if value > 0.0 and self.ensemble < 2:
+                raise ConfigError(f"learner config {key!r} > 0 needs 'ensemble' >= 2 (the members' spread)")
         try:
             _ = self.exploration  # its own checks raise
             validate_weights(np.asarray(self.weight_grid, dtype=float))
@@ -736,26 +733,21 @@ class BatchedMorlNfq:
         Also takes histories (K, M, stage + 1, 4). With the history state, rows (K, M, 4) continue the
         M episodes of the previous call (stage - 1; stage 0 starts new ones); EpisodeError otherwise.
         """
-        obs = self._check_stage_observations(stage, observations, 3)
-        states = self._query_states(stage, obs, self._query_rows, strict=True)
-        weights = np.broadcast_to(self.weights[:, None, :], (*obs.shape[:2], N_OBJECTIVES))
-        with _ThreadLimit(self.config.torch_threads):
-            return self._q_all_actions(self.models, stage, states, weights)[0]
+        return self._query_q(stage, observations)[0]
 
     def greedy_actions(self, stage: int, observations: Any) -> np.ndarray:
         """Goal-policy actions (no exploration, ties to the lowest BHF) for raw rows (K, M, 4) -> (K, M);
         histories as in ``q_values``."""
-        if self.config.pessimism == 0.0:
-            q = self.q_values(stage, observations)
-        else:
-            obs = self._check_stage_observations(stage, observations, 3)
-            states = self._query_states(stage, obs, self._query_rows, strict=True)
-            weights = np.broadcast_to(self.weights[:, None, :], (*obs.shape[:2], N_OBJECTIVES))
-            with _ThreadLimit(self.config.torch_threads):
-                cautious = self._q_all_actions(self.models, stage, states, weights, -self.config.pessimism)[1]
-            assert cautious is not None
-            q = cautious
-        return argmax_ties(self._scores(q, self.weights[:, None, None, :]))
+        mean, cautious = self._query_q(stage, observations, -self.config.pessimism)
+        return argmax_ties(self._scores(mean if cautious is None else cautious, self.weights[:, None, None, :]))
+
+    def _query_q(self, stage: int, observations: Any, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+        """``q_values`` and its version shifted by ``shift`` members' spreads (``_q_all_actions``)."""
+        obs = self._check_stage_observations(stage, observations, 3)
+        states = self._query_states(stage, obs, self._query_rows, strict=True)
+        weights = np.broadcast_to(self.weights[:, None, :], (*obs.shape[:2], N_OBJECTIVES))
+        with _ThreadLimit(self.config.torch_threads):
+            return self._q_all_actions(self.models, stage, states, weights, shift)
 
     @property
     def _explore_shift(self) -> float:
@@ -857,7 +849,8 @@ class BatchedMorlNfq:
             else:
                 next_states = np.repeat(self._stage_states(states, t + 1), g, axis=1)  # (K, N*G, d), sample-major
                 assert new_models is not None  # stage t + 1 is fitted before stage t
-                shift = -cfg.pessimism if cfg.update == "off_policy" else 0.0
+                chooses = cfg.update == "off_policy" and not (cfg.vector_q and cfg.off_policy_max == "componentwise")
+                shift = -cfg.pessimism if chooses else 0.0  # a' is chosen by the goal policy's scores
                 q_next, q_low = self._q_all_actions(new_models, t + 1, next_states,
                                                     w_ng.reshape(k, n * g, N_OBJECTIVES), shift)
                 q_next = q_next.reshape(k, n, g, N_ACTIONS, -1)
