@@ -31,13 +31,13 @@ observation_ranges:
   bh_offset_mm: [0.0, 0.25]
   bhf_applied_kN: [0.0, 140.0]
 
-calibration: {flange_resistance_factor: 0.760266, bending_factor: 2.50886,
-  bending_under_tension_factor: 0.490464, contact_support_MPa: 1883.72,
-  punch_arc_load_transfer_per_rad: 0.000336738, thickening_suppression_kN: 15.2327,
-  stroke_offset_mm: 1.21316, depth_factor: 0.955046, holder_lift_factor: 0.366442,
-  flange_thickening_factor: 3.99337, hinge_bending_factor: 1.87419, flange_tilt_mm: 0.999999,
-  flange_tilt_bhf_kN: 8.29239, flange_tilt_stroke_mm: 4.74027, holder_seating_mm: 0.00141159,
-  holder_lift_memory: 0.353363, holder_lift_pressure_exponent: 0.3414, holder_lift_suppression_kN: 1999.58,
-  holder_lift_suppression_exponent: 9.52435, die_bending_onset_deg: 44.5597}
+calibration: {flange_resistance_factor: 0.807424, bending_factor: 2.44204,
+  bending_under_tension_factor: 0.634668, contact_support_MPa: 819.878,
+  punch_arc_load_transfer_per_rad: 0.033432, thickening_suppression_kN: 15.3231, stroke_offset_mm: 1.4752,
+  depth_factor: 0.96265, holder_lift_factor: 0.33234, flange_thickening_factor: 3.99916,
+  hinge_bending_factor: 1.91014, flange_tilt_mm: 0.999999, flange_tilt_bhf_kN: 8.39712,
+  flange_tilt_stroke_mm: 4.91059, holder_seating_mm: 0.00134312, holder_lift_memory: 0.326953,
+  holder_lift_pressure_exponent: 0.337038, holder_lift_suppression_kN: 1967.17,
+  holder_lift_suppression_exponent: 8.19767, die_bending_onset_deg: 37.1997}
 
 numerics: {substep_mm: 0.5, punch_radius_elements: 16, wall_elements: 5}

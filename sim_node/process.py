@@ -176,26 +176,26 @@ class CalibrationConfig:
       mean thickness, whose suppression is thickening_suppression_kN). Observation only.
     """
 
-    flange_resistance_factor: float = 0.760266
-    bending_factor: float = 2.50886
-    bending_under_tension_factor: float = 0.490464
-    contact_support_MPa: float = 1883.72
-    punch_arc_load_transfer_per_rad: float = 0.000336738
-    thickening_suppression_kN: float = 15.2327
-    stroke_offset_mm: float = 1.21316
-    depth_factor: float = 0.955046
-    holder_lift_factor: float = 0.366442
-    flange_thickening_factor: float = 3.99337
-    hinge_bending_factor: float = 1.87419
+    flange_resistance_factor: float = 0.807424
+    bending_factor: float = 2.44204
+    bending_under_tension_factor: float = 0.634668
+    contact_support_MPa: float = 819.878
+    punch_arc_load_transfer_per_rad: float = 0.033432
+    thickening_suppression_kN: float = 15.3231
+    stroke_offset_mm: float = 1.4752
+    depth_factor: float = 0.96265
+    holder_lift_factor: float = 0.33234
+    flange_thickening_factor: float = 3.99916
+    hinge_bending_factor: float = 1.91014
     flange_tilt_mm: float = 0.999999
-    flange_tilt_bhf_kN: float = 8.29239
-    flange_tilt_stroke_mm: float = 4.74027
-    holder_seating_mm: float = 0.00141159
-    holder_lift_memory: float = 0.353363
-    holder_lift_pressure_exponent: float = 0.3414
-    holder_lift_suppression_kN: float = 1999.58
-    holder_lift_suppression_exponent: float = 9.52435
-    die_bending_onset_deg: float = 44.5597
+    flange_tilt_bhf_kN: float = 8.39712
+    flange_tilt_stroke_mm: float = 4.91059
+    holder_seating_mm: float = 0.00134312
+    holder_lift_memory: float = 0.326953
+    holder_lift_pressure_exponent: float = 0.337038
+    holder_lift_suppression_kN: float = 1967.17
+    holder_lift_suppression_exponent: float = 8.19767
+    die_bending_onset_deg: float = 37.1997
 
 
 @dataclass(frozen=True)

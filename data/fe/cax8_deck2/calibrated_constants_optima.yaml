@@ -1,5 +1,5 @@
 # Fast-model coefficients fitted to the CalculiX dataset data/fe/cax8_deck2 (FE config 3a0f54955262f09b) by morl-fe-validate --calibrate
-#   --fit-kinds constant,optimum --fit-from data/fe/cax8_deck2/calibrated.yaml --global-iterations 40:
+#   --fit-kinds constant,optimum --fit-from data/fe/cax8_deck2/calibrated_13_runs.yaml --global-iterations 40:
 # 23 runs of kinds ['constant', 'optimum'] (held out: none), cost 3.38 -> 0.77. Report: data/fe/cax8_deck2/validation_constants_optima/validation.md
 # Fitted runs: const0_mu0.028 const1_mu0.028 const3_mu0.028 const2_mu0.028 const4_mu0.028 const6_mu0.028 optimum_66266_mu0.028 optimum_66056_mu0.028 optimum_60066_mu0.028 optimum_60166_mu0.028 const6_mu0.056 const5_mu0.028 const2_mu0.056 const1_mu0.056 optimum_66146_mu0.028 optimum_66026_mu0.028 optimum_66366_mu0.028 optimum_66126_mu0.056 optimum_65016_mu0.056 const3_mu0.056 const5_mu0.056 const4_mu0.056 optimum_66246_mu0.056
 calibration:
