@@ -53,6 +53,8 @@ from machine import with_machine  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results" / "learning.json"
 ZERO_SHOT_RESULTS = RESULTS.with_name("learning_zero_shot.json")
 PARTS = ("grid", "zero_shot")
+# What a plain run measures: the defaults and the paper preset; the other CONFIGS are side-by-side studies.
+DEFAULT_CONFIGS = ("default", "paper")
 # Friction spreads: mu = ceil(0.14 Beta(alpha, beta) / 0.014) * 0.014 (sim_node.process.sample_friction).
 # beta_3_15 is the default process's; beta_1_75_5 the wider spread of the authors' published environment.
 FRICTIONS = {"beta_3_15": {"alpha": 3.0, "beta": 15.0}, "beta_1_75_5": {"alpha": 1.75, "beta": 5.0}}
@@ -268,8 +270,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=2000)
     parser.add_argument("--weights", type=parse_weight_pair, nargs="+", default=list(WEIGHTS))
     parser.add_argument("--frictions", nargs="+", choices=sorted(FRICTIONS), default=list(FRICTIONS))
-    parser.add_argument("--configs", nargs="+", default=list(CONFIGS),
-                        help=f"learner configurations: {sorted(CONFIGS)} or a learner YAML")
+    parser.add_argument("--configs", nargs="+", default=list(DEFAULT_CONFIGS),
+                        help=f"learner configurations (default: {' '.join(DEFAULT_CONFIGS)}): {sorted(CONFIGS)} "
+                             "or a learner YAML")
     parser.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS))
     parser.add_argument("--zero-shot-seeds", type=int, default=4, help="learners per variant and configuration")
     parser.add_argument("--process-config", default=None,
