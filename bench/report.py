@@ -120,7 +120,7 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
     "learning_learning_rate_1": learning_rows({"default": "defaults",
                                                "learning_rate_1": "defaults and learning_rate 1"}),
     "learning_learning_rate_0_85": learning_rows({"learning_rate_0_85": "defaults and learning_rate 0.85"}),
-    "learning_decision_runs_fit": learning_rows({"default": "defaults, on calibrated_decision_runs.yaml"}),
+    "learning_decision_runs_fit": learning_rows({"default": "defaults, on the default fit at full precision"}),
     "learning_pessimism": learning_rows({f"pessimism_{p}": f"defaults and pessimism {p.replace('_', '.')}"
                                          for p in ("0_5", "1", "2")}),
     "learning_wide_9_1": learning_rows({"default": "defaults", "lbfgs_75": "defaults and 75 L-BFGS steps",
