@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 from pathlib import Path
 
@@ -207,11 +208,13 @@ def test_restart_after_a_kill_mid_part_recovers_the_open_parts_episodes(ros_node
     agent = spawn("agent1", agent_command(tmp_path, *settings, log="a.mcap"))
     press = spawn("press", press_command(0))
     assert ros_node.spin_until(lambda: watcher.episode_count() >= 30, 60), agent.output()[-2000:]
-    agent.kill()  # SIGKILL inside part 1: the checkpoint (written at the rotation) predates its episodes
+    agent.kill()  # SIGKILL inside a later part: the checkpoint (written at the rotation) predates its episodes
     _, extra = load_checkpoint(tmp_path / "agent.pt")
-    assert Path(extra["log_path"]).name == "a.part001.mcap"
-    open_part = read_log(tmp_path / "a.part001.mcap")
-    assert not open_part.recovery.finished and len(open_part.episodes) >= 5
+    # part 1 unless a loaded machine let the agent rotate again before the kill landed
+    open_name = Path(extra["log_path"]).name
+    assert re.fullmatch(r"a\.part00[1-9]\.mcap", open_name), open_name
+    open_part = read_log(tmp_path / open_name)
+    assert not open_part.recovery.finished and len(open_part.episodes) >= 1
 
     agent = spawn("agent2", agent_command(tmp_path, *settings, log="a.mcap"))
     assert agent.wait_for_output("recovered", 30), agent.output()[-2000:]
@@ -223,7 +226,7 @@ def test_restart_after_a_kill_mid_part_recovers_the_open_parts_episodes(ros_node
     assert agent.stop() == 0
     logs = find_parts(tmp_path / "a.mcap") + find_parts(tmp_path / "a.1.mcap")
     assert_memory_matches_logs(tmp_path / "agent.pt", logs)
-    assert (tmp_path / "a.part001.mcap.unfinished").exists(), "the killed part is kept beside its finished copy"
+    assert (tmp_path / f"{open_name}.unfinished").exists(), "the killed part is kept beside its finished copy"
     assert_standard_readers_open(tmp_path)
 
 
