@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 import signal
 from pathlib import Path
 
@@ -212,7 +211,7 @@ def test_restart_after_a_kill_mid_part_recovers_the_open_parts_episodes(ros_node
     _, extra = load_checkpoint(tmp_path / "agent.pt")
     # part 1 unless a loaded machine let the agent rotate again before the kill landed
     open_name = Path(extra["log_path"]).name
-    assert re.fullmatch(r"a\.part00[1-9]\.mcap", open_name), open_name
+    assert open_name in {part_path(tmp_path / "a.mcap", i).name for i in range(1, 10)}, open_name
     open_part = read_log(tmp_path / open_name)
     assert not open_part.recovery.finished and len(open_part.episodes) >= 1
 
