@@ -66,7 +66,8 @@ CONFIGS = {"default": {}, "paper": {"preset": "paper"}, "action_input_bhf": {"ac
            "late_nets_100_ensemble_5": {"ensemble": 5, "hidden_layers": [[5], [10, 10], [50, 50], [100, 100],
                                                                           [100, 100]]},
            "retrain_every_25": {"retrain_every": 25}, "learning_rate_1": {"learning_rate": 1.0},
-           "learning_rate_0_85": {"learning_rate": 0.85}, "pessimism_0_5": {"pessimism": 0.5},
+           "learning_rate_0_85": {"learning_rate": 0.85}, "pessimism_0": {"pessimism": 0.0},
+           "pessimism_0_5": {"pessimism": 0.5},
            "pessimism_1": {"pessimism": 1.0}, "pessimism_2": {"pessimism": 2.0}}
 ZERO_SHOT_TRAIN = (5.0, 5.0)
 ZERO_SHOT_WEIGHTS = ((7.5, 2.5), (3.5, 6.5))

@@ -68,6 +68,7 @@ def _worst_mean(path: str) -> Callable[[dict], Any]:
 LEARNING_SPREADS = {"beta_3_15": "Beta(3, 15)", "beta_1_75_5": "Beta(1.75, 5)"}
 LEARNING_WEIGHTS = ("9_1", "8_2", "5_5", "2_8")
 BHF_INPUT = "defaults with the BHF input (action_input: bhf)"
+NO_CAUTION = "defaults with pessimism 0"  # the learners of runs whose recorded configs have pessimism 0 or none
 
 
 def learning_rows(labels: dict[str, str]) -> list[tuple[str, Callable[[dict], Any], str]]:
@@ -114,21 +115,26 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
     # these runs' "default" fed the BHF: their recorded configs name no action_input
     "learning_handfit": learning_rows({"default": BHF_INPUT, "paper": "paper preset"}),
     "learning_exploration": learning_rows({"default": BHF_INPUT, "epsilon0_0.3": f"{BHF_INPUT} and epsilon0 0.3"}),
-    "learning_exploration_bonus": learning_rows({"default": "defaults",
-                                                 "exploration_bonus_1": "defaults and exploration_bonus 1",
-                                                 "exploration_bonus_3": "defaults and exploration_bonus 3"}),
-    "learning_learning_rate_1": learning_rows({"default": "defaults",
-                                               "learning_rate_1": "defaults and learning_rate 1"}),
-    "learning_learning_rate_0_85": learning_rows({"learning_rate_0_85": "defaults and learning_rate 0.85"}),
-    "learning_decision_runs_fit": learning_rows({"default": "defaults, on the default fit at full precision"}),
-    "learning_pessimism": learning_rows({f"pessimism_{p}": f"defaults and pessimism {p.replace('_', '.')}"
+    "learning_exploration_bonus": learning_rows({"default": NO_CAUTION,
+                                                 "exploration_bonus_1": f"{NO_CAUTION} and exploration_bonus 1",
+                                                 "exploration_bonus_3": f"{NO_CAUTION} and exploration_bonus 3"}),
+    "learning_learning_rate_1": learning_rows({"default": NO_CAUTION,
+                                               "learning_rate_1": f"{NO_CAUTION} and learning_rate 1"}),
+    "learning_learning_rate_0_85": learning_rows({"learning_rate_0_85": f"{NO_CAUTION} and learning_rate 0.85"}),
+    "learning_decision_runs_fit": learning_rows({"default": f"{NO_CAUTION}, on the default fit at full precision"}),
+    "learning_pessimism": learning_rows({f"pessimism_{p}": f"defaults with pessimism {p.replace('_', '.')}"
                                          for p in ("0_5", "1", "2")}),
-    "learning_wide_9_1": learning_rows({"default": "defaults", "lbfgs_75": "defaults and 75 L-BFGS steps",
-                                        "lbfgs_400": "defaults and 400 L-BFGS steps",
-                                        "ensemble_5": "defaults and ensembles of 5",
-                                        "late_nets_100_ensemble_5": "defaults, 100 x 100 late networks, ensembles of 5",
-                                        "retrain_every_25": "defaults and retraining every 25 episodes",
-                                        "learning_rate_1": "defaults and learning_rate 1"}),
+    "learning_pessimism_0_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": "defaults (pessimism 0.5)"}),
+    "learning_pessimism_5_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": "defaults (pessimism 0.5)",
+                                             "pessimism_1": "defaults with pessimism 1",
+                                             "learning_rate_1": f"{NO_CAUTION} and learning_rate 1"}),
+    "learning_wide_9_1": learning_rows({"default": NO_CAUTION, "lbfgs_75": f"{NO_CAUTION} and 75 L-BFGS steps",
+                                        "lbfgs_400": f"{NO_CAUTION} and 400 L-BFGS steps",
+                                        "ensemble_5": f"{NO_CAUTION} and ensembles of 5",
+                                        "late_nets_100_ensemble_5": f"{NO_CAUTION}, 100 x 100 late networks, "
+                                                                    "ensembles of 5",
+                                        "retrain_every_25": f"{NO_CAUTION} and retraining every 25 episodes",
+                                        "learning_rate_1": f"{NO_CAUTION} and learning_rate 1"}),
     "study": [
         ("batched L-BFGS against the autograd fit, K = 32, N = 1000", _get("training_K32_N1000.speedup"), "x"),
         ("batched L-BFGS, executed share of 1-thread matmul FLOP/s", _get("training_fraction_of_matmul_1_thread"), ""),

@@ -24,7 +24,7 @@ random_ties: true             # break exact ties of the explorative policy at ra
 reward_scale: 10.0            # targets are divided by this before fitting (rewards lie in [0, 10])
 ensemble: 3                   # networks per stage from independent inits, Q = their mean (paper: 1)
 exploration_bonus: 0.0        # optimism b: explorative choices by H(mean + b std of the members' Q); 0 = off
-pessimism: 0.0                # caution p: goal-policy choices (and the target's a') by H(mean - p std); 0 = off
+pessimism: 0.5                # caution p: goal-policy choices (and the target's a') by H(mean - p std) (paper: 0)
 target_clip: false            # clip targets to [0, reward_scale]
 warm_start: true              # each fit starts from the installed networks (paper: from scratch)
 weight_grid:                  # weights the weight-conditioned variant relabels D over (w_infeed, w_thickness)

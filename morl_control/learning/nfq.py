@@ -72,8 +72,8 @@ class EpisodeError(ValueError):
 class LearnerConfig:
     """All learner settings. The defaults are the paper's method with the changes docs/learner.md
     measures (history state, data input scaling, one input per action, scalarized off-policy maximum,
-    epsilon0 0.2, warm-started fits of 150 L-BFGS steps, ensembles of 3); ``paper()`` gives the paper's
-    settings."""
+    epsilon0 0.2, warm-started fits of 150 L-BFGS steps, ensembles of 3, a goal policy cautious by half the
+    members' spread); ``paper()`` gives the paper's settings."""
 
     variant: str = "morl"
     update: str = "off_policy"  # "off_policy" (Q-learning target) or "on_policy" (SARSA, a' sampled)
@@ -95,7 +95,7 @@ class LearnerConfig:
     # explorative choices score f(mean + bonus * spread of the members' Q, w): optimism where they disagree
     exploration_bonus: float = 0.0
     # the goal policy scores f(mean - pessimism * spread of the members' Q, w): caution where they disagree
-    pessimism: float = 0.0
+    pessimism: float = 0.5
     target_clip: bool = False  # clip fit targets to the reward range [0, reward_scale]
     warm_start: bool = True  # start each fit from the installed networks instead of a fresh init
     weight_grid: tuple[tuple[float, float], ...] = tuple((10.0 - k, float(k)) for k in range(1, 10))
