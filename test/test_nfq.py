@@ -220,6 +220,23 @@ def test_a_checkpoint_config_without_action_input_loads_with_the_bhf_input(tmp_p
     np.testing.assert_array_equal(loaded.q_values(4, np.ones((1, 2, 4))), learner.q_values(4, np.ones((1, 2, 4))))
 
 
+def test_a_checkpoint_config_without_pessimism_loads_with_the_cautionless_goal_policy(tmp_path):
+    learner = MorlNfq(LearnerConfig(retrain_every=15, pessimism=0.0, **SMALL), (5, 5), seed=2, normalizer=NORMALIZER)
+    run_learner(learner, MatchingMdp(0), 15)
+    path = tmp_path / "learner.pt"
+    learner.save(path)
+    payload = torch.load(path, weights_only=True)
+    meta = json.loads(payload["metadata_json"])
+    del meta["config"]["pessimism"]
+    payload["metadata_json"] = json.dumps(meta)
+    payload["digest"] = payload_digest(payload)
+    torch.save(payload, path)
+    loaded = MorlNfq.load(path)
+    assert LearnerConfig().pessimism == 0.5 and loaded.config.pessimism == 0.0
+    rows = np.random.default_rng(0).uniform(size=(1, 50, 4))
+    np.testing.assert_array_equal(loaded.greedy_actions(0, rows), learner.greedy_actions(0, rows))
+
+
 def test_batched_checkpoint_round_trip(tmp_path):
     batch = BatchedMorlNfq(paper(variant="baseline", retrain_every=5, **SMALL), 2, (5, 5), 3, NORMALIZER)
     obs, act, rew = episode()

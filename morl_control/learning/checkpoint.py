@@ -177,8 +177,8 @@ def load_checkpoint(path: str | Path, as_class: type | None = None) -> tuple[Any
              f"checkpoint version {payload.get('version')!r} is not supported (expected {FORMAT_VERSION})")
     try:
         meta = json.loads(payload["metadata_json"])
-        # a checkpoint config without the key belongs to a learner fed the BHF
-        config = LearnerConfig.from_dict({"action_input": "bhf", **meta["config"]})
+        # a checkpoint config without these keys belongs to a learner fed the BHF, with no caution
+        config = LearnerConfig.from_dict({"action_input": "bhf", "pessimism": 0.0, **meta["config"]})
         k = int(meta["n_learners"])
         cls: type[Any] = as_class or (MorlNfq if meta["class"] == "MorlNfq" else BatchedMorlNfq)
         normalizer = StateNormalizer(tuple(meta["normalizer"]["low"]), tuple(meta["normalizer"]["high"]))
