@@ -125,6 +125,7 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
     "learning_pessimism": learning_rows({f"pessimism_{p}": f"defaults with pessimism {p.replace('_', '.')}"
                                          for p in ("0_5", "1", "2")}),
     "learning_pessimism_0_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": "defaults (pessimism 0.5)"}),
+    "learning_5_5_seeds_108_115": learning_rows({"default": "defaults, seeds 108-115"}),
     "learning_pessimism_5_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": "defaults (pessimism 0.5)",
                                              "pessimism_1": "defaults with pessimism 1",
                                              "learning_rate_1": f"{NO_CAUTION} and learning_rate 1"}),
