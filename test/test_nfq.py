@@ -204,17 +204,22 @@ def test_checkpoint_round_trip_continues_identically(tmp_path, base):
     assert all(torch.equal(x, y) for x, y in zip(learner.models.thetas, loaded.models.thetas, strict=True))
 
 
+def drop_config_key(path, key: str) -> None:
+    """Rewrite a checkpoint (signed again) as one saved before the config had ``key``."""
+    payload = torch.load(path, weights_only=True)
+    meta = json.loads(payload["metadata_json"])
+    del meta["config"][key]
+    payload["metadata_json"] = json.dumps(meta)
+    payload["digest"] = payload_digest(payload)
+    torch.save(payload, path)
+
+
 def test_a_checkpoint_config_without_action_input_loads_with_the_bhf_input(tmp_path):
     learner = MorlNfq(paper(retrain_every=15, **SMALL), (5, 5), seed=2, normalizer=NORMALIZER)
     run_learner(learner, MatchingMdp(0), 15)
     path = tmp_path / "learner.pt"
     learner.save(path)
-    payload = torch.load(path, weights_only=True)
-    meta = json.loads(payload["metadata_json"])
-    del meta["config"]["action_input"]
-    payload["metadata_json"] = json.dumps(meta)
-    payload["digest"] = payload_digest(payload)
-    torch.save(payload, path)
+    drop_config_key(path, "action_input")
     loaded = MorlNfq.load(path)
     assert LearnerConfig().action_input == "one_hot" and loaded.config.action_input == "bhf"
     np.testing.assert_array_equal(loaded.q_values(4, np.ones((1, 2, 4))), learner.q_values(4, np.ones((1, 2, 4))))
@@ -225,12 +230,7 @@ def test_a_checkpoint_config_without_pessimism_loads_with_the_cautionless_goal_p
     run_learner(learner, MatchingMdp(0), 15)
     path = tmp_path / "learner.pt"
     learner.save(path)
-    payload = torch.load(path, weights_only=True)
-    meta = json.loads(payload["metadata_json"])
-    del meta["config"]["pessimism"]
-    payload["metadata_json"] = json.dumps(meta)
-    payload["digest"] = payload_digest(payload)
-    torch.save(payload, path)
+    drop_config_key(path, "pessimism")
     loaded = MorlNfq.load(path)
     assert LearnerConfig().pessimism == 0.5 and loaded.config.pessimism == 0.0
     rows = np.random.default_rng(0).uniform(size=(1, 50, 4))
