@@ -39,7 +39,7 @@ class PlannedRun:
     """One FE run of the dataset: an id, its kind, the action schedule, friction and mesh overrides."""
 
     run_id: str
-    kind: str  # constant | random | mesh_check | optimum | rival | one_stage
+    kind: str  # constant | random | mesh_check | optimum | rival | one_stage | policy
     actions: tuple[int, ...]
     friction: float
     mesh: tuple[tuple[str, int], ...] = ()
@@ -141,6 +141,31 @@ def plan_decision_runs(process_config=None) -> list[PlannedRun]:
             if key not in seen:
                 seen.add(key)
                 plan.append(run)
+    return plan
+
+
+def plan_policy_runs(results: Sequence[str | Path], rows: Sequence[dict[str, Any]] = ()) -> list[PlannedRun]:
+    """The parts learned policies pressed in the FE (`bench/bench_policy_in_fe.py` result files), as runs
+    of kind "policy": schedules a learner chose from the fast model, so they test its ranking where the
+    controller acts, and cost nothing through the FE cache that bench filled. Schedules the dataset
+    (`rows`) or an earlier file holds at the same friction are left out."""
+    seen = {(tuple(int(r[f"action_{k}"]) for k in range(5)), round(float(r["friction"]), 6)) for r in rows}
+    plan = []
+    for path in results:
+        try:
+            data = json.loads(Path(path).read_text(encoding="utf-8"))
+            parts = [(float(mu), schedule) for mu, at in zip(data["frictions"], data["results"].values(), strict=True)
+                     for weight in at["weights"].values() for schedule in weight["policy_schedules"]]
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"--policy-results {path}: not a bench_policy_in_fe result ({exc})") from None
+        for mu, schedule in parts:
+            actions = tuple(int(a) for a in schedule)
+            if len(actions) != 5 or not all(0 <= a < 7 for a in actions):
+                raise ValueError(f"--policy-results {path}: schedule {schedule} is not 5 actions in 0..6")
+            key = (actions, round(mu, 6))
+            if key not in seen:
+                seen.add(key)
+                plan.append(PlannedRun(f"policy_{''.join(map(str, actions))}_mu{mu:.3f}", "policy", actions, mu))
     return plan
 
 
@@ -246,6 +271,20 @@ def _solve_planned(run: PlannedRun, base: dict[str, Any], cache_dir: str | Path 
     return simulator.simulate_actions(list(run.actions), run.friction).to_dict()
 
 
+def _plans_so_far(meta_path: Path, plan: dict[str, Any]) -> dict[str, Any]:
+    """Every plan the dataset's runs come from, by name (the reference plan has none), with `plan` (this
+    invocation's) replacing an earlier one of its name; `meta.json`'s `plan` is the latest alone."""
+    try:
+        previous = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        previous = {}
+    plans = dict(previous.get("plans") or {})
+    for entry in (previous.get("plan"), plan):
+        if isinstance(entry, dict):
+            plans[str(entry.get("name", "reference"))] = entry
+    return plans
+
+
 def produce_dataset(out: str | Path, limit: int | None = None, n_random: int = 39, seed: int = 0,
                     cache_dir: str | Path | None = None, config: fem.FemConfig | None = None,
                     log=print, jobs: int = 1, only: str | None = None, plan: Sequence[PlannedRun] | None = None,
@@ -280,6 +319,7 @@ def produce_dataset(out: str | Path, limit: int | None = None, n_random: int = 3
         rows = updated
         _write_jsonl(out, rows)
         _write_csv(out, rows)
+    meta["plans"] = _plans_so_far(out / "meta.json", meta["plan"])
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
     done = {row["run_id"] for row in rows}
     todo = [run for run in (plan_runs(n_random, seed) if plan is None else plan)
@@ -332,9 +372,12 @@ def main_dataset(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="runs solved at once (one per core; default 1)")
     parser.add_argument("--only", default=None,
                         help="regular expression: solve only the planned runs whose id matches")
-    parser.add_argument("--plan", choices=("reference", "decisions"), default="reference",
+    parser.add_argument("--plan", choices=("reference", "decisions", "policy"), default="reference",
                         help="reference: constants, mesh check and random schedules (plan_runs); decisions: the "
-                             "runs that test a fast model's choices (plan_decision_runs)")
+                             "runs that test a fast model's choices (plan_decision_runs); policy: the parts of "
+                             "--policy-results (plan_policy_runs)")
+    parser.add_argument("--policy-results", nargs="+", default=[], metavar="JSON",
+                        help="--plan policy: bench_policy_in_fe result files whose parts become runs")
     parser.add_argument("--plan-process", default=None,
                         help="process config of the fast model whose choices --plan decisions tests "
                              "(default: the default model, config/process.yaml)")
@@ -354,6 +397,13 @@ def main_dataset(argv: Sequence[str] | None = None) -> int:
                          "calibration": planner.to_dict()["calibration"], "weights": DECISION_WEIGHTS,
                          "frictions": DECISION_FRICTIONS, "failure_frictions": FAILURE_FRICTIONS,
                          "fit_kinds": FIT_KINDS}
+        if args.plan == "policy":
+            if not args.policy_results:
+                raise ValueError("--plan policy needs --policy-results (bench_policy_in_fe result files)")
+            plan = plan_policy_runs(args.policy_results, load_runs(args.out))
+            plan_info = {"name": "policy", "policy_results": [Path(p).name for p in args.policy_results]}
+        elif args.policy_results:
+            raise ValueError("--policy-results is read by --plan policy only")
         produce_dataset(args.out, args.limit, args.random, args.seed, args.cache, config, jobs=args.jobs,
                         only=args.only, plan=plan, plan_info=plan_info)
     except (fem.FemError, ValueError, OSError) as exc:

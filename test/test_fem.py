@@ -688,6 +688,31 @@ def test_the_decision_plan_tests_the_models_choices():
     assert set(fv.FIT_KINDS).isdisjoint({"optimum", "rival", "one_stage"})
 
 
+def test_the_policy_plan_takes_the_parts_learned_policies_pressed(tmp_path, capsys):
+    def policy_result(path, mu, schedules):
+        path.write_text(json.dumps({"frictions": [mu], "results": {f"mu_{mu}": {"weights": {
+            f"w_{k}": {"policy_schedules": [s]} for k, s in enumerate(schedules)}}}}))
+        return path
+
+    first = policy_result(tmp_path / "a.json", 0.056, [[3, 5, 0, 1, 6], [6, 6, 1, 3, 6], [3, 5, 0, 1, 6]])
+    second = policy_result(tmp_path / "b.json", 0.056, [[3, 5, 0, 1, 6], [4, 6, 2, 5, 6]])
+    dataset = [{"run_id": "optimum_66136_mu0.056", "friction": 0.056,
+                **{f"action_{k}": a for k, a in enumerate((6, 6, 1, 3, 6))}}]
+    plan = fv.plan_policy_runs([first, second], dataset)
+    # Each schedule once per friction, none the dataset already holds, and never fitted by default.
+    assert [(r.run_id, r.kind, r.friction) for r in plan] == [("policy_35016_mu0.056", "policy", 0.056),
+                                                              ("policy_46256_mu0.056", "policy", 0.056)]
+    assert "policy" not in fv.FIT_KINDS
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"frictions": [0.056]}')
+    assert fv.main_dataset(["--out", str(tmp_path / "fe"), "--plan", "policy", "--policy-results", str(broken),
+                            "--limit", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "broken.json" in err and "bench_policy_in_fe" in err
+    assert fv.main_dataset(["--out", str(tmp_path / "fe"), "--plan", "policy", "--limit", "0"]) == 2
+    assert "--policy-results" in capsys.readouterr().err
+
+
 def test_relative_errors_come_with_and_without_their_floors():
     rows = _synthetic_rows()
     fast = fv.fast_model_results(rows)
@@ -785,6 +810,10 @@ def test_dataset_producer_solves_only_the_runs_it_is_told(tmp_path):
                               only=only)
     assert [r["run_id"] for r in rows] == ["const3_mu0.028", "const6_mu0.056"]  # in the plan's order
     assert json.loads((tmp_path / "fe" / "meta.json").read_text())["plan"]["only"] == only
+    fv.produce_dataset(tmp_path / "fe", limit=0, cache_dir=tmp_path / "cache", config=config, log=lambda _: None,
+                       plan=[], plan_info={"name": "decisions"})
+    meta = json.loads((tmp_path / "fe" / "meta.json").read_text())  # the latest plan, and every plan so far
+    assert meta["plan"] == {"name": "decisions"} and meta["plans"]["reference"]["only"] == only
     assert "max_punch_penetration_mm" in (tmp_path / "fe" / "runs.csv").read_text().splitlines()[0]
     with pytest.raises(ValueError, match="regular expression"):
         fv.produce_dataset(tmp_path / "fe2", config=config, only="const[")
