@@ -271,6 +271,10 @@ def _solve_planned(run: PlannedRun, base: dict[str, Any], cache_dir: str | Path 
     return simulator.simulate_actions(list(run.actions), run.friction).to_dict()
 
 
+def _part_key(friction: float, actions: Sequence[int], radial: int, thickness: int) -> tuple:
+    return round(float(friction), 6), tuple(int(a) for a in actions), int(radial), int(thickness)
+
+
 def _plans_so_far(meta_path: Path, plan: dict[str, Any]) -> dict[str, Any]:
     """Every plan the dataset's runs come from, by name (the reference plan has none), with `plan` (this
     invocation's) replacing an earlier one of its name; `meta.json`'s `plan` is the latest alone."""
@@ -289,7 +293,8 @@ def produce_dataset(out: str | Path, limit: int | None = None, n_random: int = 3
                     cache_dir: str | Path | None = None, config: fem.FemConfig | None = None,
                     log=print, jobs: int = 1, only: str | None = None, plan: Sequence[PlannedRun] | None = None,
                     plan_info: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Run the planned FE runs not yet in `out/runs.jsonl` (at most `limit`), recording each at once.
+    """Run the planned FE runs not yet in `out/runs.jsonl` (at most `limit`), recording each at once. A
+    run is there under its id, or as the same part (schedule, friction and mesh) under another plan's id.
 
     The plan is `plan` (described in meta.json by `plan_info`), else the reference plan `plan_runs`.
 
@@ -322,8 +327,16 @@ def produce_dataset(out: str | Path, limit: int | None = None, n_random: int = 3
     meta["plans"] = _plans_so_far(out / "meta.json", meta["plan"])
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
     done = {row["run_id"] for row in rows}
+    solved = {_part_key(row["friction"], [row[f"action_{k}"] for k in range(5)], row["radial_elements"],
+                        row["thickness_elements"]) for row in rows}
+
+    def held(run: PlannedRun) -> bool:  # the same part under another id (another plan's role for it)
+        mesh = _run_config(base, run).mesh
+        return _part_key(run.friction, run.actions, mesh.radial_elements, mesh.thickness_elements) in solved
+
     todo = [run for run in (plan_runs(n_random, seed) if plan is None else plan)
-            if run.run_id not in done and (selected is None or selected.search(run.run_id))][:limit]
+            if run.run_id not in done and not held(run)
+            and (selected is None or selected.search(run.run_id))][:limit]
     start = time.monotonic()
 
     def record(k: int, run: PlannedRun, result: fem.FemResult) -> None:

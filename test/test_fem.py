@@ -814,6 +814,12 @@ def test_dataset_producer_solves_only_the_runs_it_is_told(tmp_path):
                        plan=[], plan_info={"name": "decisions"})
     meta = json.loads((tmp_path / "fe" / "meta.json").read_text())  # the latest plan, and every plan so far
     assert meta["plan"] == {"name": "decisions"} and meta["plans"]["reference"]["only"] == only
+    # A part the dataset holds under another plan's id is not solved or recorded twice; another mesh is.
+    same_part = fv.PlannedRun("rival_33333_mu0.028", "rival", (3,) * 5, 0.028)
+    finer = fv.PlannedRun("fine_33333_mu0.028", "mesh_check", (3,) * 5, 0.028, (("radial_elements", 100),))
+    rows = fv.produce_dataset(tmp_path / "fe", cache_dir=tmp_path / "cache", config=config, log=lambda _: None,
+                              plan=[same_part, finer], plan_info={"name": "decisions"})
+    assert [r["run_id"] for r in rows] == ["const3_mu0.028", "const6_mu0.056", "fine_33333_mu0.028"]
     assert "max_punch_penetration_mm" in (tmp_path / "fe" / "runs.csv").read_text().splitlines()[0]
     with pytest.raises(ValueError, match="regular expression"):
         fv.produce_dataset(tmp_path / "fe2", config=config, only="const[")
