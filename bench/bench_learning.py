@@ -68,7 +68,12 @@ CONFIGS = {"default": {}, "paper": {"preset": "paper"}, "action_input_bhf": {"ac
            "retrain_every_25": {"retrain_every": 25}, "learning_rate_1": {"learning_rate": 1.0},
            "learning_rate_0_85": {"learning_rate": 0.85}, "pessimism_0": {"pessimism": 0.0},
            "pessimism_0_5": {"pessimism": 0.5},
-           "pessimism_1": {"pessimism": 1.0}, "pessimism_2": {"pessimism": 2.0}}
+           "pessimism_1": {"pessimism": 1.0}, "pessimism_2": {"pessimism": 2.0},
+           "early_nets_20_50": {"hidden_layers": [[20], [50, 50], [50, 50], [50, 50], [50, 50]]},
+           "early_nets_20_50_ensemble_5": {"ensemble": 5,
+                                           "hidden_layers": [[20], [50, 50], [50, 50], [50, 50], [50, 50]]},
+           "late_nets_20": {"hidden_layers": [[5], [10, 10], [20, 20], [20, 20], [20, 20]]},
+           "late_nets_20_ensemble_5": {"ensemble": 5, "hidden_layers": [[5], [10, 10], [20, 20], [20, 20], [20, 20]]}}
 ZERO_SHOT_TRAIN = (5.0, 5.0)
 ZERO_SHOT_WEIGHTS = ((7.5, 2.5), (3.5, 6.5))
 ZERO_SHOT_VARIANTS = ("weight_conditioned", "relabelled", "morl")

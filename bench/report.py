@@ -129,6 +129,10 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
     "learning_pessimism_5_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": "defaults (pessimism 0.5)",
                                              "pessimism_1": "defaults with pessimism 1",
                                              "learning_rate_1": f"{NO_CAUTION} and learning_rate 1"}),
+    "learning_networks_5_5": learning_rows({"default": "defaults", "ensemble_5": "defaults and ensembles of 5",
+                                            "early_nets_20_50": "defaults, 20 and 50 x 50 networks at stages 0-1",
+                                            "early_nets_20_50_ensemble_5": "defaults, 20 and 50 x 50 networks at "
+                                                                           "stages 0-1, ensembles of 5"}),
     "learning_wide_9_1": learning_rows({"default": NO_CAUTION, "lbfgs_75": f"{NO_CAUTION} and 75 L-BFGS steps",
                                         "lbfgs_400": f"{NO_CAUTION} and 400 L-BFGS steps",
                                         "ensemble_5": f"{NO_CAUTION} and ensembles of 5",
