@@ -476,6 +476,38 @@ def fast_model_results(rows: Sequence[dict[str, Any]], process_config=None) -> d
     return out
 
 
+def observation_shift(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray],
+                      process_config=None) -> list[dict[str, Any]]:
+    """What a feedback policy trained on the fast model reads from the FE's observations, per friction of
+    the intact FE runs: the model's error (FE - model, at each run's schedule and friction) in units of
+    the press's measurement noise sigma, mean and standard deviation over the runs, per observable and
+    stage (1-5); beside it the model's friction signal, the mean change of its observation when the
+    friction rises one level (`friction.step`) with the schedules fixed. Where the error exceeds the
+    signal, the FE's observations point the policy at another friction."""
+    from sim_node.process import ProcessConfig, simulate_schedules
+
+    cfg = process_config or ProcessConfig()
+    sigma = cfg.noise_sigma
+    table = []
+    for mu in sorted({round(float(r["friction"]), 6) for r in rows}):
+        at = [k for k, r in enumerate(rows) if round(float(r["friction"]), 6) == mu and not r["failed"]
+              and not bool(np.asarray(fast["failed"])[k])]
+        if not at:
+            continue
+        schedules = np.array([[int(rows[k][f"action_{i}"]) for i in range(5)] for k in at])
+        higher = simulate_schedules(schedules, np.full(len(at), mu + cfg.friction.step), cfg)["observations"]
+        entry: dict[str, Any] = {"friction": mu, "runs": len(at)}
+        for f, name in enumerate(OBSERVABLES):
+            model = np.asarray(fast[name], dtype=float)[at]
+            error = (_array([rows[k] for k in at], name) - model) / sigma[f]
+            signal = (higher[:, 1:, f] - model) / sigma[f]
+            entry[name] = {"error_mean_sigma": error.mean(axis=0).round(2).tolist(),
+                           "error_std_sigma": error.std(axis=0).round(2).tolist(),
+                           "friction_signal_sigma": signal.mean(axis=0).round(2).tolist()}
+        table.append(entry)
+    return table
+
+
 def error_table(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray],
                 floors: dict[str, float] | None = None) -> dict[str, dict[str, float]]:
     """Per observable, end quantity and reward term: mean/max absolute error vs FE, and relative error
@@ -886,6 +918,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                          "failure_agreement": failure_agreement(usable, fast["failed"]),
                          "trends_agree": all(t["agrees"] for t in trends),
                          "decisions": decision_table(usable, fast),
+                         "observation_shift": observation_shift(usable, fast, config),
                          "mean_reward_error_points": float(np.mean([
                              np.mean(np.abs(np.asarray(fast[n]) - _array(usable, n))) for n in REWARD_TERMS]))}
         held_out = [k for k, r in enumerate(usable) if not in_fit(r)]
@@ -962,6 +995,20 @@ def _markdown(report: dict[str, Any]) -> str:
             lines.append("")
             if ho.get("decisions"):
                 lines += ["Decisions, held-out runs:", ""] + _decision_lines(ho["decisions"]) + [""]
+        if part.get("observation_shift"):
+            lines += ["Observation error against the friction signal (intact runs; noise sigmas, stages "
+                      "1-5): FE - model, mean (std over the runs), and the model's change for one friction "
+                      "level up:",
+                      "", "| mu | runs | observable | FE - model | friction signal |",
+                      "| --- | --- | --- | --- | --- |"]
+            for entry in part["observation_shift"]:
+                for name in OBSERVABLES:
+                    e = entry[name]
+                    shown = " / ".join(f"{m:+.1f} ({d:.1f})" for m, d in zip(e["error_mean_sigma"],
+                                                                            e["error_std_sigma"], strict=True))
+                    signal = " / ".join(f"{v:+.1f}" for v in e["friction_signal_sigma"])
+                    lines.append(f"| {entry['friction']:.3f} | {entry['runs']} | {name} | {shown} | {signal} |")
+            lines.append("")
         bad = [t for t in part["trends"] if not t["agrees"]]
         for t in bad:
             fixed = {k: v for k, v in t.items() if k in ("friction", "action")}

@@ -713,6 +713,29 @@ def test_the_policy_plan_takes_the_parts_learned_policies_pressed(tmp_path, caps
     assert "--policy-results" in capsys.readouterr().err
 
 
+def test_observation_shift_sets_the_models_error_beside_its_friction_signal():
+    from sim_node.process import ProcessConfig, simulate_schedules
+
+    rows = _synthetic_rows()
+    sigma = ProcessConfig().noise_sigma
+    for r in rows:
+        if r["friction"] == 0.028:  # the FE force of stage 3 reads 4 sigma high, every other value exact
+            r["punch_force_N_3"] += 4 * sigma[0]
+    fast = fv.fast_model_results(rows)
+    table = {e["friction"]: e for e in fv.observation_shift(rows, fast)}
+    intact = [r for r in rows if r["friction"] == 0.028 and not r["failed"]]
+    assert table[0.028]["runs"] == len(intact) > 0
+    assert table[0.028]["punch_force_N"]["error_mean_sigma"] == pytest.approx([0, 0, 4, 0, 0], abs=1e-6)
+    assert table[0.028]["punch_force_N"]["error_std_sigma"] == pytest.approx([0] * 5, abs=1e-6)
+    assert table[0.056]["blank_infeed_mm"]["error_mean_sigma"] == pytest.approx([0] * 5, abs=1e-6)
+    # The signal is the model's own change for one friction level up, on the same schedules.
+    schedules = np.array([[r[f"action_{k}"] for k in range(5)] for r in intact])
+    low, high = (simulate_schedules(schedules, mu)["observations"][:, 1:, 1] for mu in (0.028, 0.042))
+    assert table[0.028]["blank_infeed_mm"]["friction_signal_sigma"] == pytest.approx(
+        ((high - low) / sigma[1]).mean(axis=0), abs=0.01)
+    assert max(abs(v) for v in table[0.028]["punch_force_N"]["friction_signal_sigma"]) > 1  # friction shows
+
+
 def test_relative_errors_come_with_and_without_their_floors():
     rows = _synthetic_rows()
     fast = fv.fast_model_results(rows)
