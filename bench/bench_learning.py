@@ -59,21 +59,26 @@ DEFAULT_CONFIGS = ("default", "paper")
 # beta_3_15 is the default process's; beta_1_75_5 the wider spread of the authors' published environment.
 FRICTIONS = {"beta_3_15": {"alpha": 3.0, "beta": 15.0}, "beta_1_75_5": {"alpha": 1.75, "beta": 5.0}}
 WEIGHTS = ((9.0, 1.0), (8.0, 2.0), (5.0, 5.0), (2.0, 8.0))
+# The side-by-side studies' settings, over the defaults; those measured before the defaults took the small
+# late networks and five members name the networks they ran with (NETS_50_3), so each reproduces its file.
+NETS_50_3 = {"ensemble": 3, "hidden_layers": [[5], [10, 10], [50, 50], [50, 50], [50, 50]]}
+NETS_20 = [[5], [10, 10], [20, 20], [20, 20], [20, 20]]
+EARLY_NETS_20_50 = [[20], [50, 50], [50, 50], [50, 50], [50, 50]]
 CONFIGS = {"default": {}, "paper": {"preset": "paper"}, "action_input_bhf": {"action_input": "bhf"},
            "exploration_bonus_1": {"exploration_bonus": 1.0}, "exploration_bonus_3": {"exploration_bonus": 3.0},
            "lbfgs_75": {"lbfgs": {"max_iter": 75}}, "lbfgs_400": {"lbfgs": {"max_iter": 400}},
-           "ensemble_5": {"ensemble": 5},
+           "ensemble_5": {**NETS_50_3, "ensemble": 5},
            "late_nets_100_ensemble_5": {"ensemble": 5, "hidden_layers": [[5], [10, 10], [50, 50], [100, 100],
                                                                           [100, 100]]},
            "retrain_every_25": {"retrain_every": 25}, "learning_rate_1": {"learning_rate": 1.0},
-           "learning_rate_0_85": {"learning_rate": 0.85}, "pessimism_0": {"pessimism": 0.0},
-           "pessimism_0_5": {"pessimism": 0.5},
-           "pessimism_1": {"pessimism": 1.0}, "pessimism_2": {"pessimism": 2.0},
-           "early_nets_20_50": {"hidden_layers": [[20], [50, 50], [50, 50], [50, 50], [50, 50]]},
-           "early_nets_20_50_ensemble_5": {"ensemble": 5,
-                                           "hidden_layers": [[20], [50, 50], [50, 50], [50, 50], [50, 50]]},
-           "late_nets_20": {"hidden_layers": [[5], [10, 10], [20, 20], [20, 20], [20, 20]]},
-           "late_nets_20_ensemble_5": {"ensemble": 5, "hidden_layers": [[5], [10, 10], [20, 20], [20, 20], [20, 20]]}}
+           "learning_rate_0_85": {"learning_rate": 0.85}, "pessimism_0": {**NETS_50_3, "pessimism": 0.0},
+           "pessimism_0_5": {**NETS_50_3, "pessimism": 0.5},
+           "pessimism_1": {**NETS_50_3, "pessimism": 1.0}, "pessimism_2": {**NETS_50_3, "pessimism": 2.0},
+           "early_nets_20_50": {"ensemble": 3, "hidden_layers": EARLY_NETS_20_50},
+           "early_nets_20_50_ensemble_5": {"ensemble": 5, "hidden_layers": EARLY_NETS_20_50},
+           "late_nets_20": {"ensemble": 3, "hidden_layers": NETS_20},
+           "late_nets_20_ensemble_5": {"ensemble": 5, "hidden_layers": NETS_20},
+           "late_nets_50_ensemble_3": NETS_50_3}
 ZERO_SHOT_TRAIN = (5.0, 5.0)
 ZERO_SHOT_WEIGHTS = ((7.5, 2.5), (3.5, 6.5))
 ZERO_SHOT_VARIANTS = ("weight_conditioned", "relabelled", "morl")

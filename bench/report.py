@@ -69,6 +69,7 @@ LEARNING_SPREADS = {"beta_3_15": "Beta(3, 15)", "beta_1_75_5": "Beta(1.75, 5)"}
 LEARNING_WEIGHTS = ("9_1", "8_2", "5_5", "2_8")
 BHF_INPUT = "defaults with the BHF input (action_input: bhf)"
 NO_CAUTION = "defaults with pessimism 0"  # the learners of runs whose recorded configs have pessimism 0 or none
+NETS_50_3 = "defaults with 50 x 50 networks at stages 2-4 and ensembles of 3"  # recorded ensemble 3, 50 x 50
 
 
 def learning_rows(labels: dict[str, str]) -> list[tuple[str, Callable[[dict], Any], str]]:
@@ -124,15 +125,17 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
     "learning_decision_runs_fit": learning_rows({"default": f"{NO_CAUTION}, on the default fit at full precision"}),
     "learning_pessimism": learning_rows({f"pessimism_{p}": f"defaults with pessimism {p.replace('_', '.')}"
                                          for p in ("0_5", "1", "2")}),
-    "learning_pessimism_0_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": "defaults (pessimism 0.5)"}),
-    "learning_5_5_seeds_108_115": learning_rows({"default": "defaults, seeds 108-115"}),
-    "learning_pessimism_5_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": "defaults (pessimism 0.5)",
+    "learning_pessimism_0_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": NETS_50_3}),
+    "learning_5_5_seeds_108_115": learning_rows({"default": f"{NETS_50_3}, seeds 108-115"}),
+    "learning_pessimism_5_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": NETS_50_3,
                                              "pessimism_1": "defaults with pessimism 1",
                                              "learning_rate_1": f"{NO_CAUTION} and learning_rate 1"}),
-    "learning_networks_5_5": learning_rows({"default": "defaults", "ensemble_5": "defaults and ensembles of 5",
-                                            "early_nets_20_50": "defaults, 20 and 50 x 50 networks at stages 0-1",
-                                            "early_nets_20_50_ensemble_5": "defaults, 20 and 50 x 50 networks at "
-                                                                           "stages 0-1, ensembles of 5"}),
+    "learning_networks_5_5": learning_rows({"default": NETS_50_3, "ensemble_5": f"{NETS_50_3}, 5 members",
+                                            "early_nets_20_50": f"{NETS_50_3}, 20 and 50 x 50 at stages 0-1",
+                                            "early_nets_20_50_ensemble_5": f"{NETS_50_3}, 20 and 50 x 50 at "
+                                                                           "stages 0-1, 5 members"}),
+    "learning_late_nets_20_ensemble_5": learning_rows({"late_nets_20_ensemble_5": "defaults (20 x 20 networks "
+                                                                                  "at stages 2-4, ensembles of 5)"}),
     "learning_wide_9_1": learning_rows({"default": NO_CAUTION, "lbfgs_75": f"{NO_CAUTION} and 75 L-BFGS steps",
                                         "lbfgs_400": f"{NO_CAUTION} and 400 L-BFGS steps",
                                         "ensemble_5": f"{NO_CAUTION} and ensembles of 5",

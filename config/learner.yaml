@@ -11,9 +11,9 @@ action_input: one_hot         # one_hot: one network input per action | bhf: the
 hidden_layers:                # per stage t = 0..4 (paper: 5 | 10,10 | 50,50 x3)
   - [5]
   - [10, 10]
-  - [50, 50]
-  - [50, 50]
-  - [50, 50]
+  - [20, 20]
+  - [20, 20]
+  - [20, 20]
 retrain_every: 50             # J: episodes between full re-trainings
 learning_rate: 0.7            # alpha in Q <- (1 - alpha) Q_old + alpha * target
 discount: 1.0                 # gamma (fixed horizon, terminal rewards)
@@ -22,7 +22,7 @@ epsilon_decay: 0.001
 epsilon_index: task           # task: i restarts at each reconfiguration | global
 random_ties: true             # break exact ties of the explorative policy at random (learner RNG)
 reward_scale: 10.0            # targets are divided by this before fitting (rewards lie in [0, 10])
-ensemble: 3                   # networks per stage from independent inits, Q = their mean (paper: 1)
+ensemble: 5                   # networks per stage from independent inits, Q = their mean (paper: 1)
 exploration_bonus: 0.0        # optimism b: explorative choices by H(mean + b std of the members' Q); 0 = off
 pessimism: 0.5                # caution p: goal-policy choices (and the target's a') by H(mean - p std) (paper: 0)
 target_clip: false            # clip targets to [0, reward_scale]

@@ -63,7 +63,7 @@ def test_press_and_agent_with_no_parameters_run_the_closed_loop(tmp_path, ros_no
     assert press_status == 0, press_log[-3000:]
     assert "Traceback" not in agent_log + press_log
     assert "log none, checkpoint none" in agent_log and rate > 0
-    assert "learner morl/off_policy (defaults), state history, ensemble 3" in agent_log
+    assert "learner morl/off_policy (defaults), state history, ensemble 5" in agent_log
     assert list(folder.iterdir()) == [], "the defaults write nothing where the user stands"
 
 

@@ -82,7 +82,7 @@ class LearnerConfig:
     state: str = "history"  # "history": the episode's rows so far; "row": the stage's observation row (paper)
     input_scaling: str = "data"  # "data": standardized over D at each fit; "range": observation ranges only
     action_input: str = "one_hot"  # "one_hot": one input per action; "bhf": the candidate BHF / 140 kN (paper)
-    hidden_layers: tuple[tuple[int, ...], ...] = ((5,), (10, 10), (50, 50), (50, 50), (50, 50))
+    hidden_layers: tuple[tuple[int, ...], ...] = ((5,), (10, 10), (20, 20), (20, 20), (20, 20))
     retrain_every: int = 50
     learning_rate: float = 0.7
     discount: float = 1.0
@@ -91,7 +91,7 @@ class LearnerConfig:
     epsilon_index: str = "task"
     random_ties: bool = True
     reward_scale: float = 10.0
-    ensemble: int = 3  # networks per stage, fitted from independent inits; Q is their mean
+    ensemble: int = 5  # networks per stage, fitted from independent inits; Q is their mean
     # explorative choices score f(mean + bonus * spread of the members' Q, w): optimism where they disagree
     exploration_bonus: float = 0.0
     # the goal policy scores f(mean - pessimism * spread of the members' Q, w): caution where they disagree
