@@ -214,7 +214,8 @@ def test_press_restarted_with_defaults_continues_from_the_agent_status(graph, sp
     description = []
     graph("reader").create_subscription(String, PRESS_DESCRIPTION, lambda m: description.append(m.data), LATCHED_QOS)
     press = spawn("press", press_args("episodes:=2"))
-    assert graph.spin_until(lambda: len(agent.results) >= 2, 40), press.output()[-2000:]
+    # The latched description reaches the reader once discovery matches them, maybe after the results.
+    assert graph.spin_until(lambda: len(agent.results) >= 2 and description, 40), press.output()[-2000:]
     assert press.wait(20) == 0
     assert sorted(agent.results) == [37, 38]
     assert min(agent.observations)[0] == 37
