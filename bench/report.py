@@ -127,6 +127,7 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
                                          for p in ("0_5", "1", "2")}),
     "learning_pessimism_0_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": NETS_50_3}),
     "learning_5_5_seeds_108_115": learning_rows({"default": f"{NETS_50_3}, seeds 108-115"}),
+    "learning_5_5_seeds_108_115_late_nets_20": learning_rows({"default": "defaults, seeds 108-115"}),
     "learning_pessimism_5_5": learning_rows({"default": NO_CAUTION, "pessimism_0_5": NETS_50_3,
                                              "pessimism_1": "defaults with pessimism 1",
                                              "learning_rate_1": f"{NO_CAUTION} and learning_rate 1"}),
