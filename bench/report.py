@@ -135,6 +135,9 @@ HEADLINES: dict[str, list[tuple[str, Callable[[dict], Any], str]]] = {
                                             "early_nets_20_50": f"{NETS_50_3}, 20 and 50 x 50 at stages 0-1",
                                             "early_nets_20_50_ensemble_5": f"{NETS_50_3}, 20 and 50 x 50 at "
                                                                            "stages 0-1, 5 members"}),
+    "learning_late_nets_20_5_5": learning_rows({"late_nets_20": "20 x 20 networks at stages 2-4, ensembles of 3",
+                                                "late_nets_20_ensemble_5": "defaults (20 x 20 networks at stages "
+                                                                           "2-4, ensembles of 5)"}),
     "learning_late_nets_20_ensemble_5": learning_rows({"late_nets_20_ensemble_5": "defaults (20 x 20 networks "
                                                                                   "at stages 2-4, ensembles of 5)"}),
     "learning_wide_9_1": learning_rows({"default": NO_CAUTION, "lbfgs_75": f"{NO_CAUTION} and 75 L-BFGS steps",
