@@ -63,6 +63,29 @@ def test_greedy_evaluation_of_untrained_learners_runs_the_lowest_bhf_on_common_f
     np.testing.assert_allclose(result.oracle_fraction, result.mean_h / 8.0)
 
 
+def test_an_observation_error_shifts_what_the_policies_see_and_not_the_process():
+    pytest.importorskip("sim_node.process")
+
+    class Recorder:  # a goal policy that plays 20 kN and keeps the rows it was shown
+        n_learners, weights = 1, np.array([[5.0, 5.0]])
+
+        def __init__(self):
+            self.seen = []
+
+        def greedy_actions(self, t, rows):
+            self.seen.append(np.array(rows))
+            return np.zeros(rows.shape[:2], dtype=np.int64)
+
+    error = np.zeros((6, 4))
+    error[2, 0], error[3, 1] = 5000.0, -0.1  # the force after stage 2, the infeed after stage 3
+    plain, shifted = Recorder(), Recorder()
+    a = evaluate_greedy(plain, n_episodes=10, seed=4)
+    b = evaluate_greedy(shifted, n_episodes=10, seed=4, observation_error=lambda mu: error)
+    for t in range(5):
+        np.testing.assert_allclose(shifted.seen[t] - plain.seen[t], np.broadcast_to(error[t], (1, 10, 4)))
+    np.testing.assert_array_equal(a.rewards, b.rewards)  # the parts are the same; only the view differs
+
+
 def test_oracle_reference_reduces_the_solution_space(monkeypatch):
     ss = pytest.importorskip("sim_node.solution_space")
     schedules = ss.all_schedules()

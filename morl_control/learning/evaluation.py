@@ -29,12 +29,14 @@ class GreedyEvaluation:
 
 
 def evaluate_greedy(learner: BatchedMorlNfq, n_episodes: int = 1000, process_config: Any = None, seed: int = 0,
-                    oracle: Any = None) -> GreedyEvaluation:
+                    oracle: Any = None, observation_error: Any = None) -> GreedyEvaluation:
     """Run every learner's goal policy (no exploration) on ``n_episodes`` fresh simulated episodes.
 
     All K x n episodes run in one vectorized simulator; every learner meets the same n friction values
     (common random numbers), measurement noise is drawn per episode. ``oracle``: clairvoyant
     reference value(s), a float or (K,), or an ``OracleReference``; gives ``oracle_fraction``.
+    ``observation_error(friction) -> (6, 4)``: added to the rows the policies see (not to the process),
+    e.g. a plant's bias against the model the learners trained on.
     """
     from sim_node.process import DeepDrawingProcess, sample_friction
 
@@ -45,9 +47,12 @@ def evaluate_greedy(learner: BatchedMorlNfq, n_episodes: int = 1000, process_con
     friction = sample_friction(sim.config, np.random.default_rng(seed), n)
     obs = sim.reset(k * n, friction=np.tile(friction, k))
     schedules = np.zeros((k, n, N_STAGES), dtype=np.int64)
+    error = None if observation_error is None else np.stack([np.asarray(observation_error(mu), dtype=float)
+                                                             for mu in friction])  # (n, 6, 4)
     info: dict = {}
     for t in range(N_STAGES):
-        actions = learner.greedy_actions(t, obs.reshape(k, n, -1))
+        seen = obs.reshape(k, n, -1) if error is None else obs.reshape(k, n, -1) + error[None, :, t, :]
+        actions = learner.greedy_actions(t, seen)
         schedules[:, :, t] = actions
         obs, reward, _, info = sim.step(actions.reshape(-1))
     rewards = reward.reshape(k, n, -1)
