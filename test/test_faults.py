@@ -124,8 +124,9 @@ def test_timed_press_with_a_silent_agent_holds_safe_bhf_and_the_agent_learns_the
         time.sleep(0.5)
         os.kill(agent.pid, signal.SIGCONT)
         ros_node.spin_until(lambda: False, 1.0)
+    # Spun while the press runs: results left queued meanwhile could overflow the subscription's depth.
+    assert ros_node.spin_until(lambda: len(watcher.results) >= 14, 60), press.output()[-2000:]
     assert press.wait(60) == 0, press.output()[-2000:]
-    assert ros_node.spin_until(lambda: len(watcher.results) >= 14, 10)
     assert agent.stop() == 0, agent.output()[-2000:]
     assert "holding safe BHF 80" in press.output()
     assert any(r["deadline_missed"] for r in watcher.results)
