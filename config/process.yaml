@@ -31,6 +31,12 @@ observation_ranges:
   bh_offset_mm: [0.0, 0.25]
   bhf_applied_kN: [0.0, 140.0]
 
+# The model's known observation error against the plant, per stage 1-5, added to what it reports
+# (observation only: the part, its failure and its rewards do not see it). None here;
+# data/fe/cax8_deck2/calibrated_observation_bias.yaml holds the one fitted to CalculiX (docs/fem.md).
+observation_bias: {punch_force_N: [0.0, 0.0, 0.0, 0.0, 0.0], blank_infeed_mm: [0.0, 0.0, 0.0, 0.0, 0.0],
+  bh_offset_mm: [0.0, 0.0, 0.0, 0.0, 0.0]}
+
 calibration: {flange_resistance_factor: 0.807424, bending_factor: 2.44204,
   bending_under_tension_factor: 0.634668, contact_support_MPa: 819.878,
   punch_arc_load_transfer_per_rad: 0.033432, thickening_suppression_kN: 15.3231, stroke_offset_mm: 1.4752,

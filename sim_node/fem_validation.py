@@ -508,6 +508,33 @@ def observation_shift(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray
     return table
 
 
+def fit_observation_bias(rows: Sequence[dict[str, Any]], process_config=None) -> tuple[Any, dict[str, Any]]:
+    """The process config with its `observation_bias` fitted to FE runs: per observable and stage, the
+    median over the runs both backends keep intact of FE - model (the model without a bias), so a
+    policy trained on the model reads the FE's observations as the model's. The median keeps the
+    few runs whose holder lifts far off (a tilting flange) from setting the offset's bias."""
+    from sim_node.process import ProcessConfig
+
+    cfg = process_config or ProcessConfig()
+    data = cfg.to_dict()
+    data["observation_bias"] = {name: [0.0] * 5 for name in OBSERVABLES}
+    unbiased = ProcessConfig.from_dict(data)
+    good = [r for r in rows if solved(r) and r["kind"] != "mesh_check"]
+    fast = fast_model_results(good, unbiased)
+    intact = [k for k, r in enumerate(good) if not r["failed"] and not bool(np.asarray(fast["failed"])[k])]
+    if not intact:
+        raise fem.FemError("no run that both backends keep intact to fit the observation bias on")
+    rows_in = [good[k] for k in intact]
+    bias = {name: np.median(_array(rows_in, name) - np.asarray(fast[name], dtype=float)[intact], axis=0)
+            for name in OBSERVABLES}
+    data["observation_bias"] = {name: [float(f"{v:.6g}") for v in b] for name, b in bias.items()}
+    sigma = dict(zip(OBSERVABLES, cfg.noise_sigma, strict=False))
+    return ProcessConfig.from_dict(data), {
+        "runs_used": len(rows_in), "fitted_runs": [str(r["run_id"]) for r in rows_in],
+        "bias": data["observation_bias"],
+        "bias_sigma": {name: (b / sigma[name]).round(2).tolist() for name, b in bias.items()}}
+
+
 def error_table(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray],
                 floors: dict[str, float] | None = None) -> dict[str, dict[str, float]]:
     """Per observable, end quantity and reward term: mean/max absolute error vs FE, and relative error
@@ -834,7 +861,8 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
              fit_kinds: Sequence[str] = ("constant", "random"), global_iterations: int = 40,
              calibrated_config=None, start_config=None, hold_out: str | None = None,
              floors: dict[str, float] | None = None, weights: dict[str, float] | None = None,
-             fitted_runs: Sequence[str] | None = None) -> dict[str, Any]:
+             fitted_runs: Sequence[str] | None = None,
+             observation_bias_path: str | Path | None = None) -> dict[str, Any]:
     """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`.
 
     Relative errors are reported with the floors (`RELATIVE_ERROR_FLOORS`, updated by `floors`) and
@@ -846,6 +874,8 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
     calibrated model without refitting: runs added to the dataset since are then held out of its fit.
     `fitted_runs` (the ids that config was fitted to, `fitted_runs_of`) replaces `fit_kinds` and
     `hold_out` in deciding which runs are held out.
+    `observation_bias_path`: fit the calibrated model's `observation_bias` on the fit's runs
+    (`fit_observation_bias`), write that config there and report it as the calibrated model.
     """
     try:
         held_pattern = re.compile(hold_out) if hold_out else None
@@ -909,6 +939,23 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                 f"{FITTED_RUNS_HEADER} {' '.join(info['fitted_runs'])}\n"
                 + (f"# Residual weights changed: {info['weights']}\n" if info["weights"] else "")
                 + yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
+    if observation_bias_path is not None:
+        if "after" not in configs:
+            raise ValueError("an observation bias is fitted to a calibrated model: calibrate or give one")
+        fit_rows = [r for r in usable if in_fit(r)]
+        biased, bias_info = fit_observation_bias(fit_rows, configs["after"])
+        configs["after"] = biased
+        report["observation_bias"] = bias_info
+        import yaml
+
+        fitted_ids_now = [str(r["run_id"]) for r in fit_rows]
+        body = {name: biased.to_dict()[name] for name in ("calibration", "observation_bias")}
+        Path(observation_bias_path).write_text(
+            f"# Fast-model coefficients and observation bias fitted to the CalculiX dataset {data_dir} (FE "
+            f"config {fe_config.fingerprint()}) by morl-fe-validate --observation-bias-out:\n# the bias is the "
+            f"median FE - model over the {bias_info['runs_used']} intact fitted runs. Report: {out}/validation.md\n"
+            f"{FITTED_RUNS_HEADER} {' '.join(fitted_ids_now)}\n"
+            + yaml.safe_dump(body, sort_keys=False, default_flow_style=None), encoding="utf-8")
     for label, config in configs.items():
         if not usable:
             break
@@ -930,6 +977,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
                 "runs": len(held_out), "errors": error_table(rows_out, sub, floors),
                 "failure_agreement": failure_agreement(rows_out, sub["failed"]),
                 "decisions": decision_table(rows_out, sub),
+                "observation_shift": observation_shift(rows_out, sub, config),
                 "mean_reward_error_points": float(np.mean([
                     np.mean(np.abs(sub[n] - _array(rows_out, n))) for n in REWARD_TERMS]))}
     labels = {"before": "fast model", "after": "fast model, calibrated"}
@@ -968,6 +1016,20 @@ def _decision_lines(table: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _shift_lines(shift: Sequence[dict[str, Any]], which: str) -> list[str]:
+    lines = [f"Observation error against the friction signal ({which}; noise sigmas, stages 1-5): FE - "
+             "model, mean (std over the runs), and the model's change for one friction level up:",
+             "", "| mu | runs | observable | FE - model | friction signal |", "| --- | --- | --- | --- | --- |"]
+    for entry in shift:
+        for name in OBSERVABLES:
+            e = entry[name]
+            shown = " / ".join(f"{m:+.1f} ({d:.1f})" for m, d in zip(e["error_mean_sigma"], e["error_std_sigma"],
+                                                                    strict=True))
+            signal = " / ".join(f"{v:+.1f}" for v in e["friction_signal_sigma"])
+            lines.append(f"| {entry['friction']:.3f} | {entry['runs']} | {name} | {shown} | {signal} |")
+    return lines + [""]
+
+
 def _markdown(report: dict[str, Any]) -> str:
     lines = [f"# Fast model vs CalculiX: {report['usable_runs']} usable FE runs of {report['runs']}", ""]
     if report.get("relative_error_floors"):
@@ -995,25 +1057,21 @@ def _markdown(report: dict[str, Any]) -> str:
             lines.append("")
             if ho.get("decisions"):
                 lines += ["Decisions, held-out runs:", ""] + _decision_lines(ho["decisions"]) + [""]
+            if ho.get("observation_shift"):
+                lines += _shift_lines(ho["observation_shift"], "intact held-out runs")
         if part.get("observation_shift"):
-            lines += ["Observation error against the friction signal (intact runs; noise sigmas, stages "
-                      "1-5): FE - model, mean (std over the runs), and the model's change for one friction "
-                      "level up:",
-                      "", "| mu | runs | observable | FE - model | friction signal |",
-                      "| --- | --- | --- | --- | --- |"]
-            for entry in part["observation_shift"]:
-                for name in OBSERVABLES:
-                    e = entry[name]
-                    shown = " / ".join(f"{m:+.1f} ({d:.1f})" for m, d in zip(e["error_mean_sigma"],
-                                                                            e["error_std_sigma"], strict=True))
-                    signal = " / ".join(f"{v:+.1f}" for v in e["friction_signal_sigma"])
-                    lines.append(f"| {entry['friction']:.3f} | {entry['runs']} | {name} | {shown} | {signal} |")
-            lines.append("")
+            lines += _shift_lines(part["observation_shift"], "intact runs")
         bad = [t for t in part["trends"] if not t["agrees"]]
         for t in bad:
             fixed = {k: v for k, v in t.items() if k in ("friction", "action")}
             lines.append(f"- disagrees: d {t['quantity']} / d {t['variable']} at {fixed}: FE {t['fe_slope']:.4g}, "
                          f"fast {t['fast_slope']:.4g}")
+        lines.append("")
+    if report.get("observation_bias"):
+        ob = report["observation_bias"]
+        lines += [f"## observation bias (median FE - model over {ob['runs_used']} intact fitted runs, noise "
+                  "sigmas, stages 1-5)", ""]
+        lines += [f"- {name}: " + " / ".join(f"{v:+.1f}" for v in b) for name, b in ob["bias_sigma"].items()]
         lines.append("")
     if report.get("calibration"):
         lines += ["## fitted coefficients", "", "```", json.dumps(report["calibration"], indent=1), "```", ""]
@@ -1061,6 +1119,9 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
                         help="calibration: start from this process config's coefficients (e.g. the last fit)")
     parser.add_argument("--global-iterations", type=int, default=40,
                         help="calibration: generations of the global search before the local fits (0 = none)")
+    parser.add_argument("--observation-bias-out", default=None,
+                        help="fit the calibrated model's observation bias on its fitted runs, write that "
+                             "config (YAML) here and report it as the calibrated model")
     parser.add_argument("--weight", action="append", default=[], metavar="GROUP=VALUE",
                         help="calibration: weight of one residual group (CALIBRATION_WEIGHTS); repeatable")
     args = parser.parse_args(argv)
@@ -1080,7 +1141,8 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
                           n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k),
                           global_iterations=args.global_iterations, calibrated_config=calibrated,
                           start_config=fit_from, hold_out=args.hold_out, weights=weights or None,
-                          fitted_runs=fitted_runs_of(args.calibrated) if args.calibrated else None)
+                          fitted_runs=fitted_runs_of(args.calibrated) if args.calibrated else None,
+                          observation_bias_path=args.observation_bias_out)
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-validate: {exc}", file=sys.stderr)
         return 2

@@ -128,6 +128,18 @@ class ObservationRangesConfig:
 
 
 @dataclass(frozen=True)
+class ObservationBiasConfig:
+    """The fast model's systematic error on its observables against the reference process, per stage
+    (1-5, in the observable's units): reference minus model, added to every observation the model
+    reports (a model-discrepancy term; `morl-fe-validate --observation-bias-out` fits it to CalculiX).
+    Observation only: the physics, the failure verdict and the rewards do not see it."""
+
+    punch_force_N: tuple[float, ...] = (0.0,) * 5
+    blank_infeed_mm: tuple[float, ...] = (0.0,) * 5
+    bh_offset_mm: tuple[float, ...] = (0.0,) * 5
+
+
+@dataclass(frozen=True)
 class CalibrationConfig:
     """Empirical coefficients of the reduced model: the ones an FE calibration fits.
 
@@ -222,6 +234,7 @@ class ProcessConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     failure: FailureConfig = field(default_factory=FailureConfig)
     observation_ranges: ObservationRangesConfig = field(default_factory=ObservationRangesConfig)
+    observation_bias: ObservationBiasConfig = field(default_factory=ObservationBiasConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     numerics: NumericsConfig = field(default_factory=NumericsConfig)
 
@@ -258,6 +271,12 @@ class ProcessConfig:
     def observation_range_array(self) -> np.ndarray:
         """(4, 2) array of (low, high) per observable in OBSERVATION_FIELDS order."""
         return np.array([getattr(self.observation_ranges, k) for k in OBSERVATION_FIELDS], dtype=float)
+
+    @property
+    def observation_bias_array(self) -> np.ndarray:
+        """(5, 4) array: the `observation_bias` of each stage 1-5 in OBSERVATION_FIELDS order (none on the BHF)."""
+        b = self.observation_bias
+        return np.stack([b.punch_force_N, b.blank_infeed_mm, b.bh_offset_mm, (0.0,) * N_STAGES], axis=1)
 
     @property
     def noise_sigma(self) -> np.ndarray:
@@ -375,6 +394,9 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(len(s.stroke_mm) == N_STAGES, "schedule.stroke_mm", f"needs {N_STAGES} cumulative stage ends")
     _require(all(b > a for a, b in zip((0.0,) + s.stroke_mm, s.stroke_mm, strict=False)), "schedule.stroke_mm",
              "must be strictly increasing and > 0")
+    for f in dataclasses.fields(cfg.observation_bias):
+        _require(len(getattr(cfg.observation_bias, f.name)) == N_STAGES, f"observation_bias.{f.name}",
+                 f"needs one value per stage ({N_STAGES})")
     _require(fr.alpha > 0 and fr.beta > 0, "friction.alpha/beta", "must be > 0")
     _require(fr.scale > 0 and fr.step > 0, "friction.scale/step", "must be > 0")
     _require(fr.n_levels >= 1, "friction.n_levels", "must be >= 1")
@@ -891,11 +913,14 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
     st.bhf_kN = np.where(st.failed, st.bhf_kN, bhf_target_kN.astype(float))
 
 
-def _observe(model: _Model, st: _State, h: float) -> np.ndarray:
-    """Noise-free observation rows (n, 4) at stroke h after a stage (torn episodes keep their last)."""
+def _observe(model: _Model, st: _State, stage: int) -> np.ndarray:
+    """Noise-free observation rows (n, 4) after stage index ``stage`` (0-4), with the config's
+    `observation_bias` (torn episodes keep their last)."""
+    h = float(model.cfg.stroke_mm[stage])
     force = model.punch_force(st.tension_N, h)
     lift = model.holder_lift(st.rim_radius, st.bhf_kN.astype(float), st.flange_tilt_mm, st.rim_kept_lift_mm)
     obs = np.stack([force, _mean_infeed(model, st, h), lift, st.bhf_kN.astype(float)], axis=1)
+    obs += model.cfg.observation_bias_array[stage]
     st.last_observation = np.where(st.failed_before_stage[:, None], st.last_observation, obs)
     return st.last_observation.copy()
 
@@ -1051,8 +1076,7 @@ class DeepDrawingProcess:
         st = self._state
         _advance_stage(self._model, st, self.stage, self.config.bhf_levels_kN[a])
         self.stage += 1
-        h = float(self.config.stroke_mm[self.stage - 1])
-        clean = _observe(self._model, st, h)
+        clean = _observe(self._model, st, self.stage - 1)
         noisy = clean + self._noise_rng.normal(size=clean.shape) * self.config.noise_sigma[None, :]
         done = self.stage == N_STAGES
         info: dict[str, Any] = {"noise_free_observation": clean, "friction": st.friction.copy(),
@@ -1080,7 +1104,7 @@ def simulate_schedules(schedules: Any, friction: Any, config: ProcessConfig | No
     for k in range(N_STAGES):
         a = _check_actions(sched[:, k], n)
         _advance_stage(model, st, k, cfg.bhf_levels_kN[a])
-        obs[:, k + 1] = _observe(model, st, float(cfg.stroke_mm[k]))
+        obs[:, k + 1] = _observe(model, st, k)
     return _final_result(model, st, obs)
 
 

@@ -74,7 +74,7 @@ def enumerate_solution_space(config: ProcessConfig | None = None) -> SolutionSpa
         st = st.take(np.repeat(np.arange(n), N_ACTIONS))
         actions = np.tile(np.arange(N_ACTIONS), n)
         P._advance_stage(model, st, k, cfg.bhf_levels_kN[actions])
-        obs = P._observe(model, st, float(cfg.stroke_mm[k]))
+        obs = P._observe(model, st, k)
         stage_obs.append(obs.reshape(L, N_ACTIONS ** (k + 1), -1))
     draw_in, thin = P._finish(model, st)
     rewards = P._rewards(cfg, draw_in, thin, st.failed)

@@ -945,6 +945,40 @@ def test_runs_added_after_a_fit_are_its_held_out_test(tmp_path):
     assert report["calibration"]["fitted_runs"] == [r["run_id"] for r in rows[:-4]]
 
 
+def test_the_observation_bias_is_fitted_on_the_fitted_runs_and_removes_a_steady_error(tmp_path, capsys):
+    from sim_node.process import ProcessConfig
+
+    rows = _synthetic_rows()  # the shipped model's own runs, then an FE that reads a steady force offset
+    offset = [150.0, -2000.0, 900.0, 0.0, 3000.0]
+    for r in rows:
+        for k in range(1, 6):
+            r[f"punch_force_N_{k}"] += offset[k - 1]
+    _write_dataset(tmp_path / "fe", rows)
+    calibrated = tmp_path / "calibrated.yaml"
+    calibrated.write_text(f"# Fitted runs: {' '.join(r['run_id'] for r in rows[:-4])}\n"
+                          "calibration: {bending_factor: 2.44204}\n")
+    out = tmp_path / "biased.yaml"
+    fv.validate(tmp_path / "fe", tmp_path / "out", calibrated_config=ProcessConfig.from_yaml(calibrated),
+                fitted_runs=fv.fitted_runs_of(calibrated), observation_bias_path=out, pareto_sample=10)
+    biased = ProcessConfig.from_yaml(out)  # readable by the fast model, and fitted to the same runs
+    intact = [r["run_id"] for r in rows[:-4] if not r["failed"]]
+    assert fv.fitted_runs_of(out) == [r["run_id"] for r in rows[:-4]]
+    np.testing.assert_allclose(biased.observation_bias.punch_force_N, offset, atol=1e-6 * 1e5)
+    np.testing.assert_allclose(biased.observation_bias.blank_infeed_mm, 0.0, atol=1e-9)
+    report = json.loads((tmp_path / "out" / "validation.json").read_text())
+    assert report["observation_bias"]["runs_used"] <= len(intact)
+    held = report["after"]["held_out"]["observation_shift"]  # the four runs the fit never saw: no error left
+    assert held and all(abs(v) < 0.05 for entry in held for v in entry["punch_force_N"]["error_mean_sigma"])
+    assert all(v > 2 for entry in report["before"]["observation_shift"]
+               for v in np.abs(entry["punch_force_N"]["error_mean_sigma"])[[1, 4]])
+    assert "observation bias" in (tmp_path / "out" / "validation.md").read_text()
+    capsys.readouterr()
+    assert fv.main_validate(["--data", str(tmp_path / "fe"), "--out", str(tmp_path / "out3"),
+                             "--observation-bias-out", str(tmp_path / "other.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "calibrated" in err and not (tmp_path / "other.yaml").exists()
+
+
 def test_a_refit_starts_from_the_last_calibration(tmp_path, capsys):
     from sim_node.process import ProcessConfig
 

@@ -83,6 +83,8 @@ def test_the_default_is_the_fit_to_the_fe_reference_and_the_hand_fit_stays_avail
     ({"noise": {"punch_force_fraction": "loud"}}, "noise.punch_force_fraction"),
     ({"calibration": {"bending_under_tension_factor": 1.5}}, "calibration.bending_under_tension_factor"),
     ({"observation_ranges": {"punch_force_N": [5.0, 1.0]}}, "observation_ranges.punch_force_N"),
+    ({"observation_bias": {"punch_force_N": [1.0, 2.0]}}, "observation_bias.punch_force_N"),
+    ({"observation_bias": {"bh_offset_mm": [0, 0, 0, 0, float("inf")]}}, "observation_bias.bh_offset_mm"),
 ])
 def test_invalid_config_names_the_key(data: dict, key: str) -> None:
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
@@ -369,6 +371,30 @@ def test_observation_only_terms_change_observations_but_not_the_part() -> None:
     bhf = ProcessConfig().bhf_levels_kN
     np.testing.assert_allclose(lift_ratio, (1 + bhf / 50) / (1 + bhf / 500) ** 10, rtol=1e-9)
     assert lift_ratio[-1] < lift_ratio[0]
+
+
+def test_the_observation_bias_shifts_every_observation_of_its_stage_and_nothing_else() -> None:
+    """The model-discrepancy term moves what the model reports, stage by stage, in the simulator and
+    in the noise-free simulation alike; the part, its failure and its rewards stay the same."""
+    bias = {"punch_force_N": [-300.0, 4000.0, -9000.0, -6000.0, -4000.0],
+            "blank_infeed_mm": [0.0, 0.0, 0.2, -0.1, -0.1], "bh_offset_mm": [0.0, 0.0, 0.005, -0.01, 0.003]}
+    biased_config = ProcessConfig.from_dict({"observation_bias": bias})
+    expected = np.stack([bias["punch_force_N"], bias["blank_infeed_mm"], bias["bh_offset_mm"], [0.0] * 5], axis=1)
+    np.testing.assert_array_equal(biased_config.observation_bias_array, expected)
+    plain, biased = simulate_schedules(CONSTANT, 0.028), simulate_schedules(CONSTANT, 0.028, biased_config)
+    for key in ("rewards", "rim_draw_in_mm", "min_thickness_mm", "failed", "peak_punch_force_N"):
+        np.testing.assert_array_equal(biased[key], plain[key])
+    np.testing.assert_array_equal(biased["observations"][:, 0], plain["observations"][:, 0])  # the pre-stage
+    np.testing.assert_allclose(biased["observations"][:, 1:] - plain["observations"][:, 1:],
+                               np.broadcast_to(expected, (N_ACTIONS, N_STAGES, 4)), atol=1e-9)
+    sims = [DeepDrawingProcess(config, seed=3) for config in (ProcessConfig(), biased_config)]
+    for sim in sims:
+        sim.reset(4, friction=0.028)
+    for k in range(N_STAGES):
+        (obs, _, _, info), (obs_b, _, _, info_b) = (sim.step(np.full(4, 2)) for sim in sims)
+        np.testing.assert_allclose(obs_b - obs, np.broadcast_to(expected[k], (4, 4)), atol=1e-9)
+        np.testing.assert_allclose(info_b["noise_free_observation"] - info["noise_free_observation"],
+                                   np.broadcast_to(expected[k], (4, 4)), atol=1e-9)
 
 
 def test_flange_tilt_forms_early_under_a_light_holder_and_a_firm_one_flattens_it() -> None:
