@@ -1077,6 +1077,11 @@ def test_fem_process_serves_committed_fe_runs_like_the_fast_model(tmp_path):
     assert reward[0] == pytest.approx(fem.reward_vector(row["rim_draw_in_mm"], row["min_thickness_mm"], False))
     assert info["rim_draw_in_mm"][0] == pytest.approx(row["rim_draw_in_mm"]) and not info["failed"][0]
     assert press.simulator.solves == 0  # every prefix came from the cache
+    # The model's observation bias is the model's: the FE backend reports CalculiX's values without it.
+    biased = ProcessConfig.from_dict({**quiet.to_dict(), "observation_bias": {"punch_force_N": [5000.0] * 5}})
+    plant = fem.FemProcess(biased, config, seed=1, cache_dir=tmp_path / "cache")
+    plant.reset(1, friction=0.028)
+    assert plant.step([row["actions"][0]])[0][0, 0] == pytest.approx(row["punch_force_N_1"])
     # With the configured noise the measurement differs from the FE value by about its sigma.
     noisy = fem.FemProcess(ProcessConfig(), config, seed=2, cache_dir=tmp_path / "cache")
     noisy.reset(friction=0.028)
