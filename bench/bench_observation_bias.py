@@ -47,12 +47,13 @@ def fe_residuals(data_dir: Path, process: ProcessConfig, fitted_runs: set[str]) 
     rows = [r for r in fv.rescored(fv.load_runs(data_dir), fe_config)
             if fv.solved(r) and r["kind"] != "mesh_check" and r["run_id"] not in fitted_runs]
     fast = fv.fast_model_results(rows, process)
-    intact = [k for k, r in enumerate(rows) if not r["failed"] and not bool(np.asarray(fast["failed"])[k])]
+    intact = fv.intact_in_both(rows, fast)
+    errors = fv.observation_errors(rows, fast, intact)
     table: dict[float, list[np.ndarray]] = {}
-    for k in intact:
+    for j, k in enumerate(intact):
         error = np.zeros((6, 4))
         for f, name in enumerate(fv.OBSERVABLES):
-            error[1:, f] = fv._array([rows[k]], name)[0] - np.asarray(fast[name], dtype=float)[k]
+            error[1:, f] = errors[name][j]
         table.setdefault(round(float(rows[k]["friction"]), 6), []).append(error)
     if not table:
         raise ValueError(f"no intact FE run in {data_dir} outside the fitted runs")

@@ -476,6 +476,19 @@ def fast_model_results(rows: Sequence[dict[str, Any]], process_config=None) -> d
     return out
 
 
+def intact_in_both(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray]) -> list[int]:
+    """Indices of the runs that the FE and the fast model (`fast_model_results` of the rows) both keep intact."""
+    failed = np.asarray(fast["failed"], dtype=bool)
+    return [k for k, r in enumerate(rows) if not r["failed"] and not failed[k]]
+
+
+def observation_errors(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray],
+                       at: Sequence[int]) -> dict[str, np.ndarray]:
+    """Per observable, FE - model of the runs `at`, (len(at), 5) over stages 1-5, in its units."""
+    return {name: _array([rows[k] for k in at], name) - np.asarray(fast[name], dtype=float)[list(at)]
+            for name in OBSERVABLES}
+
+
 def observation_shift(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray],
                       process_config=None) -> list[dict[str, Any]]:
     """What a feedback policy trained on the fast model reads from the FE's observations, per friction of
@@ -490,16 +503,16 @@ def observation_shift(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray
     sigma = cfg.noise_sigma
     table = []
     for mu in sorted({round(float(r["friction"]), 6) for r in rows}):
-        at = [k for k, r in enumerate(rows) if round(float(r["friction"]), 6) == mu and not r["failed"]
-              and not bool(np.asarray(fast["failed"])[k])]
+        at = [k for k in intact_in_both(rows, fast) if round(float(rows[k]["friction"]), 6) == mu]
         if not at:
             continue
         schedules = np.array([[int(rows[k][f"action_{i}"]) for i in range(5)] for k in at])
         higher = simulate_schedules(schedules, np.full(len(at), mu + cfg.friction.step), cfg)["observations"]
+        errors = observation_errors(rows, fast, at)
         entry: dict[str, Any] = {"friction": mu, "runs": len(at)}
         for f, name in enumerate(OBSERVABLES):
             model = np.asarray(fast[name], dtype=float)[at]
-            error = (_array([rows[k] for k in at], name) - model) / sigma[f]
+            error = errors[name] / sigma[f]
             signal = (higher[:, 1:, f] - model) / sigma[f]
             entry[name] = {"error_mean_sigma": error.mean(axis=0).round(2).tolist(),
                            "error_std_sigma": error.std(axis=0).round(2).tolist(),
@@ -521,12 +534,11 @@ def fit_observation_bias(rows: Sequence[dict[str, Any]], process_config=None) ->
     unbiased = ProcessConfig.from_dict(data)
     good = [r for r in rows if solved(r) and r["kind"] != "mesh_check"]
     fast = fast_model_results(good, unbiased)
-    intact = [k for k, r in enumerate(good) if not r["failed"] and not bool(np.asarray(fast["failed"])[k])]
+    intact = intact_in_both(good, fast)
     if not intact:
         raise fem.FemError("no run that both backends keep intact to fit the observation bias on")
     rows_in = [good[k] for k in intact]
-    bias = {name: np.median(_array(rows_in, name) - np.asarray(fast[name], dtype=float)[intact], axis=0)
-            for name in OBSERVABLES}
+    bias = {name: np.median(e, axis=0) for name, e in observation_errors(good, fast, intact).items()}
     data["observation_bias"] = {name: [float(f"{v:.6g}") for v in b] for name, b in bias.items()}
     sigma = dict(zip(OBSERVABLES, cfg.noise_sigma, strict=False))
     return ProcessConfig.from_dict(data), {

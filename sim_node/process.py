@@ -516,6 +516,7 @@ class _Model:
 
     def __init__(self, cfg: ProcessConfig) -> None:
         self.cfg = cfg
+        self.observation_bias = cfg.observation_bias_array
         g, m, c, nu = cfg.geometry, cfg.material, cfg.calibration, cfg.numerics
         s0 = g.sheet_thickness_mm
         self.s0 = s0
@@ -920,7 +921,7 @@ def _observe(model: _Model, st: _State, stage: int) -> np.ndarray:
     force = model.punch_force(st.tension_N, h)
     lift = model.holder_lift(st.rim_radius, st.bhf_kN.astype(float), st.flange_tilt_mm, st.rim_kept_lift_mm)
     obs = np.stack([force, _mean_infeed(model, st, h), lift, st.bhf_kN.astype(float)], axis=1)
-    obs += model.cfg.observation_bias_array[stage]
+    obs += model.observation_bias[stage]
     st.last_observation = np.where(st.failed_before_stage[:, None], st.last_observation, obs)
     return st.last_observation.copy()
 
