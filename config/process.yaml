@@ -34,16 +34,16 @@ observation_ranges:
 # The model's known observation error against the plant, per stage 1-5, added to what it reports
 # (observation only: the part, its failure and its rewards do not see it). None here;
 # data/fe/cax8_deck2/calibrated_observation_bias.yaml holds the one fitted to CalculiX (docs/fem.md).
-observation_bias: {punch_force_N: [0.0, 0.0, 0.0, 0.0, 0.0], blank_infeed_mm: [0.0, 0.0, 0.0, 0.0, 0.0],
-  bh_offset_mm: [0.0, 0.0, 0.0, 0.0, 0.0]}
+observation_bias: {punch_force_N: [-2028.84, 7209.86, -9092.41, -6677.48, -5078.84], blank_infeed_mm:
+  [0.00972251, 0.0148203, 0.274862, -0.0906683, -0.114093], bh_offset_mm: [0.00056235, -0.00175868,
+  0.00152149, -0.0251946, 0.0128284]}
 
-calibration: {flange_resistance_factor: 0.807424, bending_factor: 2.44204,
-  bending_under_tension_factor: 0.634668, contact_support_MPa: 819.878,
-  punch_arc_load_transfer_per_rad: 0.033432, thickening_suppression_kN: 15.3231, stroke_offset_mm: 1.4752,
-  depth_factor: 0.96265, holder_lift_factor: 0.33234, flange_thickening_factor: 3.99916,
-  hinge_bending_factor: 1.91014, flange_tilt_mm: 0.999999, flange_tilt_bhf_kN: 8.39712,
-  flange_tilt_stroke_mm: 4.91059, holder_seating_mm: 0.00134312, holder_lift_memory: 0.326953,
-  holder_lift_pressure_exponent: 0.337038, holder_lift_suppression_kN: 1967.17,
-  holder_lift_suppression_exponent: 8.19767, die_bending_onset_deg: 37.1997}
+calibration: {flange_resistance_factor: 0.801024, bending_factor: 2.4304, bending_under_tension_factor:
+  0.634504, contact_support_MPa: 858.91, punch_arc_load_transfer_per_rad: 0.0226521,
+  thickening_suppression_kN: 18.6431, stroke_offset_mm: 1.76256, depth_factor: 0.967928, holder_lift_factor:
+  0.3513, flange_thickening_factor: 3.97661, hinge_bending_factor: 2.1305, flange_tilt_mm: 1.0,
+  flange_tilt_bhf_kN: 8.36578, flange_tilt_stroke_mm: 4.88934, holder_seating_mm: 0.00173131,
+  holder_lift_memory: 0.414992, holder_lift_pressure_exponent: 0.741111, holder_lift_suppression_kN: 1972.13,
+  holder_lift_suppression_exponent: 5.83648, die_bending_onset_deg: 40.4874, contact_friction_factor: 1.12336}
 
 numerics: {substep_mm: 0.5, punch_radius_elements: 16, wall_elements: 5}

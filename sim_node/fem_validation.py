@@ -446,6 +446,7 @@ CALIBRATION_BOUNDS = {
     "flange_thickening_factor": (0.5, 4.0), "hinge_bending_factor": (0.0, 3.0), "flange_tilt_mm": (0.0, 1.0),
     "flange_tilt_bhf_kN": (5.0, 100.0), "holder_lift_suppression_kN": (2.0, 2000.0),
     "holder_lift_suppression_exponent": (0.2, 20.0), "die_bending_onset_deg": (0.0, 60.0),
+    "contact_friction_factor": (0.5, 6.0),
     "flange_tilt_stroke_mm": (0.2, 20.0), "holder_seating_mm": (0.0, 0.01),
     "holder_lift_memory": (0.0, 1.0), "holder_lift_pressure_exponent": (0.0, 2.0),
 }
@@ -786,7 +787,8 @@ def decision_residuals(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarra
 
 def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 200,
               n_starts: int = 4, weights: dict[str, float] | None = None,
-              global_iterations: int = 40, start_config=None, decisions: bool = True) -> tuple[Any, dict[str, Any]]:
+              global_iterations: int = 40, start_config=None, decisions: bool = True,
+              profile_observation_bias: bool = False) -> tuple[Any, dict[str, Any]]:
     """Fit the fast model's `calibration` coefficients to the FE runs: a global search (differential
     evolution, `global_iterations` generations; 0 = none) and bounded least squares from its best point,
     from the shipped coefficients and from seeded random points; the lowest cost wins.
@@ -799,6 +801,9 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
     `decisions` the decision terms (`decision_residuals`: H per weight, the ranking of H per friction
     and weight, the failure verdict); each group scaled by its weight (`CALIBRATION_WEIGHTS`, with
     `weights` overriding some by name) over the square root of its length per run.
+    With `profile_observation_bias` the observables' errors lose their median per stage over the
+    intact runs: the fit matches their variation across schedules and frictions, and a constant per
+    stage is left to the observation bias (`fit_observation_bias`), as a model-discrepancy term.
     """
     changed = dict(weights or {})
     weights = {**CALIBRATION_WEIGHTS, **changed}
@@ -829,7 +834,10 @@ def calibrate(rows: Sequence[dict[str, Any]], base_config=None, max_nfev: int = 
         for name in OBSERVABLES + END_QUANTITIES:
             ref = _array(good, name)[intact]
             floor = RELATIVE_ERROR_FLOORS[name]
-            parts.append(((np.asarray(fast[name])[intact] - ref) / np.maximum(np.abs(ref), floor)).ravel())
+            error = np.asarray(fast[name])[intact] - ref
+            if profile_observation_bias and name in OBSERVABLES:
+                error = error - np.median(error, axis=0)  # the part an observation bias cannot take up
+            parts.append((error / np.maximum(np.abs(ref), floor)).ravel())
         for name in REWARD_TERMS:
             parts.append((np.asarray(fast[name]) - _array(good, name)) / 10.0)
         names = OBSERVABLES + END_QUANTITIES + REWARD_TERMS
@@ -874,7 +882,8 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
              calibrated_config=None, start_config=None, hold_out: str | None = None,
              floors: dict[str, float] | None = None, weights: dict[str, float] | None = None,
              fitted_runs: Sequence[str] | None = None,
-             observation_bias_path: str | Path | None = None) -> dict[str, Any]:
+             observation_bias_path: str | Path | None = None,
+             profile_observation_bias: bool = False) -> dict[str, Any]:
     """Write `validation.json`, `validation.md` and `pareto_mu0.028.png` under `out_dir`.
 
     Relative errors are reported with the floors (`RELATIVE_ERROR_FLOORS`, updated by `floors`) and
@@ -885,7 +894,8 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
     `calibrated_config` (a ProcessConfig fitted earlier on the runs of `fit_kinds`) is reported as the
     calibrated model without refitting: runs added to the dataset since are then held out of its fit.
     `fitted_runs` (the ids that config was fitted to, `fitted_runs_of`) replaces `fit_kinds` and
-    `hold_out` in deciding which runs are held out.
+    `hold_out` in deciding which runs are fitted and which are held out.
+    `profile_observation_bias`: the fit matches the observables up to a constant per stage (`calibrate`).
     `observation_bias_path`: fit the calibrated model's `observation_bias` on the fit's runs
     (`fit_observation_bias`), write that config there and report it as the calibrated model.
     """
@@ -934,7 +944,8 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
             raise fem.FemError(f"no solved runs of kind {list(fit_kinds)} outside hold_out {hold_out!r} "
                                "to calibrate on")
         fitted, info = calibrate(fit_rows, process_config, max_nfev=max_nfev, n_starts=n_starts,
-                                 global_iterations=global_iterations, start_config=start_config, weights=weights)
+                                 global_iterations=global_iterations, start_config=start_config, weights=weights,
+                                 profile_observation_bias=profile_observation_bias)
         info["fit_kinds"], info["hold_out"] = list(fit_kinds), hold_out
         configs["after"] = fitted
         report["calibration"] = info
@@ -945,11 +956,15 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
             body = {"calibration": fitted.to_dict()["calibration"]} if process_config is None else fitted.to_dict()
             Path(calibrated_path).write_text(
                 f"# Fast-model coefficients fitted to the CalculiX dataset {data_dir} (FE config "
-                f"{fe_config.fingerprint()}) by morl-fe-validate --calibrate:\n# {info['runs_used']} runs of kinds "
-                f"{list(fit_kinds)} (held out: {hold_out or 'none'}), cost {info['cost_before']:.4g} -> "
+                f"{fe_config.fingerprint()}) by morl-fe-validate --calibrate:\n# {info['runs_used']} runs "
+                + (f"of kinds {list(fit_kinds)} (held out: {hold_out or 'none'})" if fitted_ids is None
+                   else "of a given list (below)")
+                + f", cost {info['cost_before']:.4g} -> "
                 f"{info['cost_after']:.4g}. Report: {out}/validation.md\n"
                 f"{FITTED_RUNS_HEADER} {' '.join(info['fitted_runs'])}\n"
                 + (f"# Residual weights changed: {info['weights']}\n" if info["weights"] else "")
+                + ("# Observables matched up to a constant per stage (--profile-observation-bias)\n"
+                   if profile_observation_bias else "")
                 + yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
     if observation_bias_path is not None:
         if "after" not in configs:
@@ -1134,6 +1149,12 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--observation-bias-out", default=None,
                         help="fit the calibrated model's observation bias on its fitted runs, write that "
                              "config (YAML) here and report it as the calibrated model")
+    parser.add_argument("--fit-runs-of", default=None, metavar="FITTED_YAML",
+                        help="calibration: fit the runs that this fitted config's '# Fitted runs:' header lists "
+                             "(the same split as that fit)")
+    parser.add_argument("--profile-observation-bias", action="store_true",
+                        help="calibration: match the observables up to a constant per stage, which the "
+                             "observation bias takes up (--observation-bias-out)")
     parser.add_argument("--weight", action="append", default=[], metavar="GROUP=VALUE",
                         help="calibration: weight of one residual group (CALIBRATION_WEIGHTS); repeatable")
     args = parser.parse_args(argv)
@@ -1148,13 +1169,20 @@ def main_validate(argv: Sequence[str] | None = None) -> int:
         weights = parse_weights(args.weight)
         if weights and not args.calibrate:
             raise ValueError("--weight sets a calibration: give --calibrate too")
+        if (args.fit_runs_of or args.profile_observation_bias) and not args.calibrate:
+            raise ValueError("--fit-runs-of and --profile-observation-bias set a calibration: give --calibrate too")
+        fitted_runs = fitted_runs_of(args.calibrated) if args.calibrated else None
+        if args.fit_runs_of:
+            fitted_runs = fitted_runs_of(args.fit_runs_of)
+            if fitted_runs is None:
+                raise ValueError(f"--fit-runs-of {args.fit_runs_of}: the file has no '{FITTED_RUNS_HEADER}' header")
         calibrated_out = (args.calibrated_out or str(Path(args.data) / "calibrated.yaml")) if args.calibrate else None
         report = validate(args.data, args.out, config, args.calibrate, calibrated_out,
                           n_starts=args.starts, fit_kinds=tuple(k for k in args.fit_kinds.split(",") if k),
                           global_iterations=args.global_iterations, calibrated_config=calibrated,
                           start_config=fit_from, hold_out=args.hold_out, weights=weights or None,
-                          fitted_runs=fitted_runs_of(args.calibrated) if args.calibrated else None,
-                          observation_bias_path=args.observation_bias_out)
+                          fitted_runs=fitted_runs, observation_bias_path=args.observation_bias_out,
+                          profile_observation_bias=args.profile_observation_bias)
     except (fem.FemError, ValueError, OSError) as exc:
         print(f"morl-fe-validate: {exc}", file=sys.stderr)
         return 2

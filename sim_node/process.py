@@ -134,9 +134,9 @@ class ObservationBiasConfig:
     reports (a model-discrepancy term; `morl-fe-validate --observation-bias-out` fits it to CalculiX).
     Observation only: the physics, the failure verdict and the rewards do not see it."""
 
-    punch_force_N: tuple[float, ...] = (0.0,) * 5
-    blank_infeed_mm: tuple[float, ...] = (0.0,) * 5
-    bh_offset_mm: tuple[float, ...] = (0.0,) * 5
+    punch_force_N: tuple[float, ...] = (-2028.84, 7209.86, -9092.41, -6677.48, -5078.84)
+    blank_infeed_mm: tuple[float, ...] = (0.00972251, 0.0148203, 0.274862, -0.0906683, -0.114093)
+    bh_offset_mm: tuple[float, ...] = (0.00056235, -0.00175868, 0.00152149, -0.0251946, 0.0128284)
 
 
 @dataclass(frozen=True)
@@ -181,6 +181,9 @@ class CalibrationConfig:
       the holder sinks below the sheet's free surface in proportion to the BHF). Observation only.
     die_bending_onset_deg: free-span angle beta up to which the bending term grows linearly from zero
       (the sheet conforms to the die radius gradually; 0 = Siebel's full term from the first mm).
+    contact_friction_factor: effective friction of the holder and die contact relative to the Coulomb
+      coefficient mu, in the drawing force's friction terms 2 (f mu) BHF and exp((f mu) pi / 2) (1 = the
+      nominal forms; the contact pressure concentrates on the thickened rim and the die edge).
     holder_lift_suppression_exponent: p in the rim lift's suppression 1 / (1 + BHF / F_l)^p (1 = the
       flange's hyperbolic form; large p with F_l = p F_e tends to exp(-BHF / F_e)). Observation only.
     holder_lift_suppression_kN: F_l, BHF at which the rim thickening that lifts the holder is halved (the
@@ -188,26 +191,27 @@ class CalibrationConfig:
       mean thickness, whose suppression is thickening_suppression_kN). Observation only.
     """
 
-    flange_resistance_factor: float = 0.807424
-    bending_factor: float = 2.44204
-    bending_under_tension_factor: float = 0.634668
-    contact_support_MPa: float = 819.878
-    punch_arc_load_transfer_per_rad: float = 0.033432
-    thickening_suppression_kN: float = 15.3231
-    stroke_offset_mm: float = 1.4752
-    depth_factor: float = 0.96265
-    holder_lift_factor: float = 0.33234
-    flange_thickening_factor: float = 3.99916
-    hinge_bending_factor: float = 1.91014
-    flange_tilt_mm: float = 0.999999
-    flange_tilt_bhf_kN: float = 8.39712
-    flange_tilt_stroke_mm: float = 4.91059
-    holder_seating_mm: float = 0.00134312
-    holder_lift_memory: float = 0.326953
-    holder_lift_pressure_exponent: float = 0.337038
-    holder_lift_suppression_kN: float = 1967.17
-    holder_lift_suppression_exponent: float = 8.19767
-    die_bending_onset_deg: float = 37.1997
+    flange_resistance_factor: float = 0.801024
+    bending_factor: float = 2.4304
+    bending_under_tension_factor: float = 0.634504
+    contact_support_MPa: float = 858.91
+    punch_arc_load_transfer_per_rad: float = 0.0226521
+    thickening_suppression_kN: float = 18.6431
+    stroke_offset_mm: float = 1.76256
+    depth_factor: float = 0.967928
+    holder_lift_factor: float = 0.3513
+    flange_thickening_factor: float = 3.97661
+    hinge_bending_factor: float = 2.1305
+    flange_tilt_mm: float = 1.0
+    flange_tilt_bhf_kN: float = 8.36578
+    flange_tilt_stroke_mm: float = 4.88934
+    holder_seating_mm: float = 0.00173131
+    holder_lift_memory: float = 0.414992
+    holder_lift_pressure_exponent: float = 0.741111
+    holder_lift_suppression_kN: float = 1972.13
+    holder_lift_suppression_exponent: float = 5.83648
+    die_bending_onset_deg: float = 40.4874
+    contact_friction_factor: float = 1.12336
 
 
 @dataclass(frozen=True)
@@ -435,6 +439,7 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(0 < c.holder_lift_suppression_exponent <= 100, "calibration.holder_lift_suppression_exponent",
              "must be in (0, 100]")
     _require(0 <= c.die_bending_onset_deg <= 90, "calibration.die_bending_onset_deg", "must be in [0, 90]")
+    _require(c.contact_friction_factor > 0, "calibration.contact_friction_factor", "must be > 0")
     _require(0 < nu.substep_mm <= 5, "numerics.substep_mm", "must be in (0, 5]")
     _require(nu.punch_radius_elements >= 1, "numerics.punch_radius_elements", "must be >= 1")
     _require(nu.wall_elements >= 2, "numerics.wall_elements", "must be >= 2")
@@ -812,6 +817,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
     mu = st.friction
     r_e, s0, R0 = model.r_e, model.s0, model.R0
     c = cfg.calibration
+    mu_contact = c.contact_friction_factor * mu
     for j in range(k):
         h0, h1 = hs[j], hs[j + 1]
         bhf = bhf_start + (bhf_target_kN - bhf_start) * (j + 0.5) / k
@@ -826,10 +832,10 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         # Siebel's terms on the initial sheet thickness (the classical form; the thickened flange
         # enters only the volume bookkeeping): docs/decisions/simulator.md, S9
         flange_force = 2 * math.pi * r_e * s0 * c.flange_resistance_factor * sigma_fm * ln_ratio \
-            + 2 * mu * bhf * 1e3
+            + 2 * mu_contact * bhf * 1e3
         bend_force = c.bending_factor * 2 * math.pi * model.r_w * s0 * model.flow_stress(eps_entry) \
             * s0 / (2 * cfg.geometry.die_edge_radius_mm) * model.bending_onset[stage][j]
-        draw_tension = flange_force * np.exp(mu * math.pi / 2) + bend_force
+        draw_tension = flange_force * np.exp(mu_contact * math.pi / 2) + bend_force
         # --- wall stretching at the full drawing tension vs the geometric surface growth
         d_area_geo = float(model.profile_area(h1) - model.profile_area(h0))
         w = st.ring_weight

@@ -27,7 +27,8 @@ def test_the_errors_are_fe_minus_model_of_the_held_out_intact_runs_per_friction(
 
     bench = _bench()
     fitted = set(fv.fitted_runs_of(FE_DATA / "calibrated.yaml"))
-    process = ProcessConfig()
+    no_bias = {name: [0.0] * 5 for name in ("punch_force_N", "blank_infeed_mm", "bh_offset_mm")}
+    process = ProcessConfig.from_dict({"observation_bias": no_bias})
     table = bench.fe_residuals(FE_DATA, process, fitted)
     held_out = [r for r in fv.load_runs(FE_DATA) if fv.solved(r) and r["kind"] != "mesh_check"
                 and r["run_id"] not in fitted and not r["failed"]]
@@ -37,7 +38,7 @@ def test_the_errors_are_fe_minus_model_of_the_held_out_intact_runs_per_friction(
         assert errors.shape[1:] == (6, 4)
         assert not errors[:, 0].any() and not errors[:, :, 3].any()  # the pre-stage and the BHF are exact
 
-    # A model with an observation bias is that much closer to the FE, stage by stage.
+    # A model with an observation bias is that much closer to the FE than one without, stage by stage.
     bias = {"punch_force_N": [100.0, 200.0, 300.0, 400.0, 500.0], "blank_infeed_mm": [0.01] * 5,
             "bh_offset_mm": [0.0] * 5}
     shifted = bench.fe_residuals(FE_DATA, ProcessConfig.from_dict({"observation_bias": bias}), fitted)

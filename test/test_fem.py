@@ -956,15 +956,18 @@ def test_the_observation_bias_is_fitted_on_the_fitted_runs_and_removes_a_steady_
     _write_dataset(tmp_path / "fe", rows)
     calibrated = tmp_path / "calibrated.yaml"
     calibrated.write_text(f"# Fitted runs: {' '.join(r['run_id'] for r in rows[:-4])}\n"
-                          "calibration: {bending_factor: 2.44204}\n")
+                          f"calibration: {{bending_factor: {ProcessConfig().calibration.bending_factor}}}\n")
     out = tmp_path / "biased.yaml"
     fv.validate(tmp_path / "fe", tmp_path / "out", calibrated_config=ProcessConfig.from_yaml(calibrated),
                 fitted_runs=fv.fitted_runs_of(calibrated), observation_bias_path=out, pareto_sample=10)
     biased = ProcessConfig.from_yaml(out)  # readable by the fast model, and fitted to the same runs
     intact = [r["run_id"] for r in rows[:-4] if not r["failed"]]
     assert fv.fitted_runs_of(out) == [r["run_id"] for r in rows[:-4]]
-    np.testing.assert_allclose(biased.observation_bias.punch_force_N, offset, atol=1e-6 * 1e5)
-    np.testing.assert_allclose(biased.observation_bias.blank_infeed_mm, 0.0, atol=1e-9)
+    # the bias is FE - model without one: the offset on top of the default model's own bias
+    np.testing.assert_allclose(biased.observation_bias.punch_force_N,
+                               np.add(ProcessConfig().observation_bias.punch_force_N, offset), atol=1e-6 * 1e5)
+    np.testing.assert_allclose(biased.observation_bias.blank_infeed_mm,
+                               ProcessConfig().observation_bias.blank_infeed_mm, atol=1e-9)
     report = json.loads((tmp_path / "out" / "validation.json").read_text())
     assert report["observation_bias"]["runs_used"] <= len(intact)
     held = report["after"]["held_out"]["observation_shift"]  # the four runs the fit never saw: no error left
@@ -993,6 +996,37 @@ def test_a_refit_starts_from_the_last_calibration(tmp_path, capsys):
     assert fv.main_validate(["--data", str(tmp_path / "fe"), "--out", str(tmp_path / "out"),
                              "--fit-from", str(last_path)]) == 2
     assert "--calibrate" in capsys.readouterr().err
+
+
+def test_a_profiled_fit_ignores_a_steady_observation_error_and_refits_the_same_runs(tmp_path, capsys):
+    rows = _synthetic_rows()  # the shipped model's own runs, then an FE that reads a steady force offset
+    for r in rows:
+        for k in range(1, 6):
+            r[f"punch_force_N_{k}"] += (0.0, 4000.0, -3000.0, 2000.0, 5000.0)[k - 1]
+    quick = {"max_nfev": 1, "n_starts": 1, "global_iterations": 0}
+    _, plain = fv.calibrate(rows, **quick)
+    _, profiled = fv.calibrate(rows, profile_observation_bias=True, **quick)
+    assert profiled["cost_before"] < 1e-6 < plain["cost_before"]
+    _write_dataset(tmp_path / "fe", rows)
+    last = tmp_path / "last.yaml"
+    last.write_text(f"# Fitted runs: {rows[3]['run_id']} {rows[7]['run_id']}\ncalibration: {{}}\n")
+    out = tmp_path / "refit.yaml"
+    base = ["--data", str(tmp_path / "fe"), "--out", str(tmp_path / "out")]
+    assert fv.main_validate(base + ["--calibrate", "--fit-runs-of", str(last), "--profile-observation-bias",
+                                    "--global-iterations", "0", "--starts", "1", "--calibrated-out", str(out)]) == 0
+    assert fv.fitted_runs_of(out) == [rows[3]["run_id"], rows[7]["run_id"]]
+    assert "--profile-observation-bias" in out.read_text()
+    report = json.loads((tmp_path / "out" / "validation.json").read_text())
+    assert report["after"]["held_out"]["runs"] == len(rows) - 2
+    capsys.readouterr()
+    no_header = tmp_path / "plain.yaml"
+    no_header.write_text("calibration: {}\n")
+    for bad, message in ((["--fit-runs-of", str(last)], "--calibrate"),
+                         (["--profile-observation-bias"], "--calibrate"),
+                         (["--calibrate", "--fit-runs-of", str(no_header)], "Fitted runs")):
+        assert fv.main_validate(base + bad) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err
 
 
 def test_residual_weights_are_set_by_name_and_bad_ones_are_refused(tmp_path, capsys):

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from sim_node import fem_validation as fv
 from sim_node.process import (
     N_ACTIONS,
     N_STAGES,
@@ -61,16 +62,23 @@ def test_yaml_defaults_match_builtin_and_round_trip(tmp_path: Path) -> None:
 
 
 def test_the_default_is_the_fit_to_the_fe_reference_and_the_hand_fit_stays_available() -> None:
-    """The default coefficients are the committed CalculiX fit (to 6 significant digits); the hand fit
-    is a named config that differs from the default only in `calibration`."""
-    fit = ProcessConfig.from_yaml(REPO / "data" / "fe" / "cax8_deck2" / "calibrated.yaml").calibration
-    default = ProcessConfig().calibration
-    for name, value in fit.__dict__.items():
-        assert getattr(default, name) == pytest.approx(value, rel=1e-5, abs=1e-9), name
+    """The default coefficients and observation bias are the committed CalculiX fit (to 6 significant
+    digits); the hand fit is a named config that differs from the default only in `calibration` and in
+    having no observation bias."""
+    data = REPO / "data" / "fe" / "cax8_deck2"
+    fit = ProcessConfig.from_yaml(data / "calibrated_observation_bias.yaml")
+    assert fv.fitted_runs_of(data / "calibrated_observation_bias.yaml") == fv.fitted_runs_of(data / "calibrated.yaml")
+    assert fit.calibration == ProcessConfig.from_yaml(data / "calibrated.yaml").calibration
+    default = ProcessConfig()
+    for name, value in fit.calibration.__dict__.items():
+        assert getattr(default.calibration, name) == pytest.approx(value, rel=1e-5, abs=1e-9), name
+    np.testing.assert_allclose(default.observation_bias_array, fit.observation_bias_array, rtol=1e-5, atol=1e-12)
+    assert np.abs(default.observation_bias_array).max() > 0
     hand = ProcessConfig.from_yaml(REPO / "config" / "process_handfit.yaml")
-    assert hand.calibration != default
-    assert {k: v for k, v in hand.to_dict().items() if k != "calibration"} == \
-        {k: v for k, v in ProcessConfig().to_dict().items() if k != "calibration"}
+    assert hand.calibration != default.calibration and not hand.observation_bias_array.any()
+    assert {k: v for k, v in hand.to_dict().items() if k not in ("calibration", "observation_bias")} == \
+        {k: v for k, v in default.to_dict().items() if k not in ("calibration", "observation_bias")}
+
 
 @pytest.mark.parametrize("data, key", [
     ({"geometry": {"blank_radius": 40}}, "geometry.blank_radius"),
@@ -379,15 +387,16 @@ def test_the_observation_bias_shifts_every_observation_of_its_stage_and_nothing_
     bias = {"punch_force_N": [-300.0, 4000.0, -9000.0, -6000.0, -4000.0],
             "blank_infeed_mm": [0.0, 0.0, 0.2, -0.1, -0.1], "bh_offset_mm": [0.0, 0.0, 0.005, -0.01, 0.003]}
     biased_config = ProcessConfig.from_dict({"observation_bias": bias})
+    unbiased = ProcessConfig.from_dict({"observation_bias": {name: [0.0] * 5 for name in bias}})
     expected = np.stack([bias["punch_force_N"], bias["blank_infeed_mm"], bias["bh_offset_mm"], [0.0] * 5], axis=1)
     np.testing.assert_array_equal(biased_config.observation_bias_array, expected)
-    plain, biased = simulate_schedules(CONSTANT, 0.028), simulate_schedules(CONSTANT, 0.028, biased_config)
+    plain, biased = simulate_schedules(CONSTANT, 0.028, unbiased), simulate_schedules(CONSTANT, 0.028, biased_config)
     for key in ("rewards", "rim_draw_in_mm", "min_thickness_mm", "failed", "peak_punch_force_N"):
         np.testing.assert_array_equal(biased[key], plain[key])
     np.testing.assert_array_equal(biased["observations"][:, 0], plain["observations"][:, 0])  # the pre-stage
     np.testing.assert_allclose(biased["observations"][:, 1:] - plain["observations"][:, 1:],
                                np.broadcast_to(expected, (N_ACTIONS, N_STAGES, 4)), atol=1e-9)
-    sims = [DeepDrawingProcess(config, seed=3) for config in (ProcessConfig(), biased_config)]
+    sims = [DeepDrawingProcess(config, seed=3) for config in (unbiased, biased_config)]
     for sim in sims:
         sim.reset(4, friction=0.028)
     for k in range(N_STAGES):
@@ -448,6 +457,19 @@ def test_gradual_die_bending_lets_the_flange_move_in_the_first_stage() -> None:
     assert np.all(onset["observations"][:, 1, 0] < plain["observations"][:, 1, 0])  # less tension at 2 mm
     # the flange starts earlier, the stroke's end barely moves (its bending is in full force by then)
     np.testing.assert_allclose(onset["rim_draw_in_mm"], plain["rim_draw_in_mm"], atol=0.01)
+
+
+def test_a_stronger_contact_friction_makes_the_draw_in_more_sensitive_to_friction() -> None:
+    """contact_friction_factor scales mu in the flange and die-radius terms: at zero friction it does
+    nothing; with friction the drawing tension rises, so the wall stretches more and draws in less."""
+    nominal, firm = hand_fit(), hand_fit({"contact_friction_factor": 1.5})
+    frictionless = [simulate_schedules(CONSTANT[:4], 0.0, c)["rim_draw_in_mm"] for c in (nominal, firm)]
+    np.testing.assert_array_equal(*frictionless)
+    drop = [simulate_schedules(CONSTANT[:4], 0.0, c)["rim_draw_in_mm"]
+            - simulate_schedules(CONSTANT[:4], 0.028, c)["rim_draw_in_mm"] for c in (nominal, firm)]
+    assert np.all(drop[0] > 0) and np.all(drop[1] > drop[0])
+    with pytest.raises(ValueError, match="calibration.contact_friction_factor"):
+        hand_fit({"contact_friction_factor": 0.0})
 
 
 def test_blocked_integration_of_large_batches_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -26,3 +26,4 @@ calibration:
   holder_lift_suppression_kN: 1999.5557373739375
   holder_lift_suppression_exponent: 10.110761275331502
   die_bending_onset_deg: 47.02229342590407
+  contact_friction_factor: 1.0

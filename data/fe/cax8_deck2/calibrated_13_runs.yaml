@@ -23,3 +23,4 @@ calibration:
   holder_lift_suppression_kN: 1999.5795896241495
   holder_lift_suppression_exponent: 9.524348429062446
   die_bending_onset_deg: 44.55967909655506
+  contact_friction_factor: 1.0

@@ -23,3 +23,4 @@ calibration:
   holder_lift_suppression_kN: 1967.8591655259017
   holder_lift_suppression_exponent: 8.195026548306695
   die_bending_onset_deg: 36.08813130763543
+  contact_friction_factor: 1.0

@@ -21,3 +21,4 @@ calibration:
   holder_lift_suppression_kN: 88.31108318079285
   holder_lift_suppression_exponent: 0.9760040703441208
   die_bending_onset_deg: 11.329529057812817
+  contact_friction_factor: 1.0
