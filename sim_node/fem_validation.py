@@ -954,6 +954,8 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
 
             # On the default process only the fitted section is written; on a given base config all of it.
             body = {"calibration": fitted.to_dict()["calibration"]} if process_config is None else fitted.to_dict()
+            if profile_observation_bias:  # the steady error is left to a bias of its own (--observation-bias-out)
+                body["observation_bias"] = {name: [0.0] * 5 for name in OBSERVABLES}
             Path(calibrated_path).write_text(
                 f"# Fast-model coefficients fitted to the CalculiX dataset {data_dir} (FE config "
                 f"{fe_config.fingerprint()}) by morl-fe-validate --calibrate:\n# {info['runs_used']} runs "

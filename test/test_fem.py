@@ -999,6 +999,8 @@ def test_a_refit_starts_from_the_last_calibration(tmp_path, capsys):
 
 
 def test_a_profiled_fit_ignores_a_steady_observation_error_and_refits_the_same_runs(tmp_path, capsys):
+    from sim_node.process import ProcessConfig
+
     rows = _synthetic_rows()  # the shipped model's own runs, then an FE that reads a steady force offset
     for r in rows:
         for k in range(1, 6):
@@ -1016,6 +1018,7 @@ def test_a_profiled_fit_ignores_a_steady_observation_error_and_refits_the_same_r
                                     "--global-iterations", "0", "--starts", "1", "--calibrated-out", str(out)]) == 0
     assert fv.fitted_runs_of(out) == [rows[3]["run_id"], rows[7]["run_id"]]
     assert "--profile-observation-bias" in out.read_text()
+    assert not ProcessConfig.from_yaml(out).observation_bias_array.any()  # the bias is fitted on its own
     report = json.loads((tmp_path / "out" / "validation.json").read_text())
     assert report["after"]["held_out"]["runs"] == len(rows) - 2
     capsys.readouterr()

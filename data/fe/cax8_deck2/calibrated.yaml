@@ -24,3 +24,7 @@ calibration:
   holder_lift_suppression_exponent: 5.836478749171638
   die_bending_onset_deg: 40.48742965786058
   contact_friction_factor: 1.1233637370196985
+observation_bias:
+  punch_force_N: [0.0, 0.0, 0.0, 0.0, 0.0]
+  blank_infeed_mm: [0.0, 0.0, 0.0, 0.0, 0.0]
+  bh_offset_mm: [0.0, 0.0, 0.0, 0.0, 0.0]
