@@ -1,6 +1,6 @@
 # Default process configuration of the simulated press (sim_node.process.ProcessConfig.from_yaml).
 # Sections mirror the dataclasses; every key is optional (defaults as here), unknown keys are errors.
-# Values of the reference process (docs/process.md) except `calibration` (the reduced model's empirical
+# Values of the reference process (docs/process.md) except `calibration` and `observation_bias` (the reduced model's empirical
 # coefficients, fitted to the CalculiX reference: data/fe/cax8_deck2/calibrated.yaml to 6 digits, see
 # docs/fem.md; config/process_handfit.yaml keeps the hand fit) and `numerics` (discretisation).
 # Units: mm, kN for BHF, N for forces, MPa for stresses.
@@ -32,8 +32,8 @@ observation_ranges:
   bhf_applied_kN: [0.0, 140.0]
 
 # The model's known observation error against the plant, per stage 1-5, added to what it reports
-# (observation only: the part, its failure and its rewards do not see it). None here;
-# data/fe/cax8_deck2/calibrated_observation_bias.yaml holds the one fitted to CalculiX (docs/fem.md).
+# (observation only: the part, its failure and its rewards do not see it): the one fitted to CalculiX
+# with the coefficients below (data/fe/cax8_deck2/calibrated_observation_bias.yaml, docs/fem.md).
 observation_bias: {punch_force_N: [-2028.84, 7209.86, -9092.41, -6677.48, -5078.84], blank_infeed_mm:
   [0.00972251, 0.0148203, 0.274862, -0.0906683, -0.114093], bh_offset_mm: [0.00056235, -0.00175868,
   0.00152149, -0.0251946, 0.0128284]}
