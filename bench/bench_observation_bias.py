@@ -10,8 +10,8 @@ model over the intact FE runs of ``--fe-data`` that the model's fit did not see 
 The parts are the model's every time, so the differences are what the error alone costs::
 
     python bench/bench_observation_bias.py            # 8 seeds x 3 weights, about 8 min on 2 cores
-    python bench/bench_observation_bias.py --process-config data/fe/cax8_deck2/calibrated_observation_bias.yaml \
-        --out bench/results/observation_bias_fitted.json   # the model with its observation bias
+    python bench/bench_observation_bias.py --process-config data/fe/cax8_deck2/calibrated.yaml \
+        --out bench/results/observation_bias_without_bias.json   # the default's coefficients, no bias
 
 Writes bench/results/observation_bias.json (``--out``) with the machine (``bench/machine.py``).
 """
