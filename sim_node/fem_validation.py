@@ -67,6 +67,7 @@ def plan_runs(n_random: int = 39, seed: int = 0) -> list[PlannedRun]:
 DECISION_FRICTIONS = (0.014, 0.028, 0.042, 0.056)
 FAILURE_FRICTIONS = (0.07, 0.084, 0.098, 0.112)
 DECISION_WEIGHTS = ((5.0, 5.0), (2.0, 8.0), (8.0, 2.0))
+LIGHT_START_MAX_LEVEL = 2  # 60 kN: the light stages 1-2 of the decision plan's light_start runs
 # The runs any calibration may fit. The others (a planning model's choices) are held out to judge the
 # model that planned them; a later fit may take them in (--fit-kinds) and is judged by its own choices.
 FIT_KINDS = ("constant", "random", "mesh_check")
@@ -91,7 +92,9 @@ def plan_decision_runs(process_config=None) -> list[PlannedRun]:
     2. per weight and friction in DECISION_FRICTIONS, the optimum of `process_config`'s model;
     3. the constants at the other decision frictions;
     4. per weight and friction, the model's best rival that differs from the optimum in two or more
-       stages, and the optimum's one-stage variants (one level up or down) the model ranks best and worst;
+       stages, the optimum's one-stage variants (one level up or down) the model ranks best and worst,
+       and its best schedule that holds light (LIGHT_START_MAX_LEVEL or less) in stages 1-2, where a
+       learned policy chooses before the observations carry the friction;
     5. beyond the bulk (FAILURE_FRICTIONS): three constants each, alternating low and high levels, and
        the model's optimum per weight at 0.084, where failure is expected.
     """
@@ -132,6 +135,8 @@ def plan_decision_runs(process_config=None) -> list[PlannedRun]:
                         variants.append(best + step * int(digits[stage]))
             variants.sort(key=lambda i: -h[i])
             tiers[3] += [chosen("one_stage", variants[0], mu), chosen("one_stage", variants[-1], mu)]
+            light = (schedules[order, :2] <= LIGHT_START_MAX_LEVEL).all(axis=1)
+            tiers[3].append(chosen("light_start", int(order[np.argmax(light)]), mu))
     for k, mu in enumerate(FAILURE_FRICTIONS):
         tiers[4].append(constants(mu, (2, 4, 6) if k % 2 == 0 else (1, 3, 5)))  # type: ignore[arg-type]
     plan, seen = [], set()

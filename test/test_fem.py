@@ -673,7 +673,7 @@ def test_the_decision_plan_tests_the_models_choices():
     keys = [(r.actions, r.friction) for r in plan]
     assert len(keys) == len(set(keys)) >= 40 and len({r.run_id for r in plan}) == len(plan)
     assert [r.run_id for r in plan[:14]] == [f"const{a}_mu{mu:.3f}" for mu in (0.028, 0.056) for a in range(7)]
-    assert {r.kind for r in plan} == {"constant", "optimum", "rival", "one_stage"}
+    assert {r.kind for r in plan} == {"constant", "optimum", "rival", "one_stage", "light_start"}
     assert {r.friction for r in plan} >= set(fv.DECISION_FRICTIONS) | set(fv.FAILURE_FRICTIONS)
     schedules = all_schedules()
     mu = 0.042
@@ -685,7 +685,14 @@ def test_the_decision_plan_tests_the_models_choices():
         if run.kind == "rival":
             optimum = next(r for r in plan if r.friction == run.friction and r.kind == "optimum")
             assert run.actions != optimum.actions
-    assert set(fv.FIT_KINDS).isdisjoint({"optimum", "rival", "one_stage"})
+    light = [r for r in plan if r.kind == "light_start"]
+    assert light and all(max(r.actions[:2]) <= fv.LIGHT_START_MAX_LEVEL for r in light)
+    for w in fv.DECISION_WEIGHTS:  # the model's best light start at 0.042, unless planned in another role
+        h = harmonic_mean(rewards, w)
+        starts_light = (schedules[:, :2] <= fv.LIGHT_START_MAX_LEVEL).all(axis=1)
+        best_light = tuple(int(a) for a in schedules[np.flatnonzero(starts_light)[np.argmax(h[starts_light])]])
+        assert (best_light, mu) in keys
+    assert set(fv.FIT_KINDS).isdisjoint({"optimum", "rival", "one_stage", "light_start"})
 
 
 def test_the_policy_plan_takes_the_parts_learned_policies_pressed(tmp_path, capsys):
