@@ -536,8 +536,7 @@ def fit_observation_bias(rows: Sequence[dict[str, Any]], process_config=None) ->
 
     cfg = process_config or ProcessConfig()
     data = cfg.to_dict()
-    data["observation_bias"] = {name: [0.0] * 5 for name in OBSERVABLES}
-    unbiased = ProcessConfig.from_dict(data)
+    unbiased = cfg.without_observation_bias()
     good = [r for r in rows if solved(r) and r["kind"] != "mesh_check"]
     fast = fast_model_results(good, unbiased)
     intact = intact_in_both(good, fast)
@@ -960,7 +959,7 @@ def validate(data_dir: str | Path, out_dir: str | Path, process_config=None, do_
             # On the default process only the fitted section is written; on a given base config all of it.
             body = {"calibration": fitted.to_dict()["calibration"]} if process_config is None else fitted.to_dict()
             if profile_observation_bias:  # the steady error is left to a bias of its own (--observation-bias-out)
-                body["observation_bias"] = {name: [0.0] * 5 for name in OBSERVABLES}
+                body["observation_bias"] = fitted.without_observation_bias().to_dict()["observation_bias"]
             Path(calibrated_path).write_text(
                 f"# Fast-model coefficients fitted to the CalculiX dataset {data_dir} (FE config "
                 f"{fe_config.fingerprint()}) by morl-fe-validate --calibrate:\n# {info['runs_used']} runs "

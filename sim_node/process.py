@@ -282,6 +282,11 @@ class ProcessConfig:
         b = self.observation_bias
         return np.stack([b.punch_force_N, b.blank_infeed_mm, b.bh_offset_mm, (0.0,) * N_STAGES], axis=1)
 
+    def without_observation_bias(self) -> ProcessConfig:
+        """The same process whose model reports its observations with no bias."""
+        zero = (0.0,) * N_STAGES
+        return dataclasses.replace(self, observation_bias=ObservationBiasConfig(zero, zero, zero))
+
     @property
     def noise_sigma(self) -> np.ndarray:
         """(4,) noise sigma per observable (the applied BHF is known exactly)."""

@@ -27,8 +27,7 @@ def test_the_errors_are_fe_minus_model_of_the_held_out_intact_runs_per_friction(
 
     bench = _bench()
     fitted = set(fv.fitted_runs_of(FE_DATA / "calibrated.yaml"))
-    no_bias = {name: [0.0] * 5 for name in ("punch_force_N", "blank_infeed_mm", "bh_offset_mm")}
-    process = ProcessConfig.from_dict({"observation_bias": no_bias})
+    process = ProcessConfig().without_observation_bias()
     table = bench.fe_residuals(FE_DATA, process, fitted)
     held_out = [r for r in fv.load_runs(FE_DATA) if fv.solved(r) and r["kind"] != "mesh_check"
                 and r["run_id"] not in fitted and not r["failed"]]

@@ -387,7 +387,7 @@ def test_the_observation_bias_shifts_every_observation_of_its_stage_and_nothing_
     bias = {"punch_force_N": [-300.0, 4000.0, -9000.0, -6000.0, -4000.0],
             "blank_infeed_mm": [0.0, 0.0, 0.2, -0.1, -0.1], "bh_offset_mm": [0.0, 0.0, 0.005, -0.01, 0.003]}
     biased_config = ProcessConfig.from_dict({"observation_bias": bias})
-    unbiased = ProcessConfig.from_dict({"observation_bias": {name: [0.0] * 5 for name in bias}})
+    unbiased = ProcessConfig().without_observation_bias()
     expected = np.stack([bias["punch_force_N"], bias["blank_infeed_mm"], bias["bh_offset_mm"], [0.0] * 5], axis=1)
     np.testing.assert_array_equal(biased_config.observation_bias_array, expected)
     plain, biased = simulate_schedules(CONSTANT, 0.028, unbiased), simulate_schedules(CONSTANT, 0.028, biased_config)
