@@ -184,6 +184,10 @@ class CalibrationConfig:
     contact_friction_factor: effective friction of the holder and die contact relative to the Coulomb
       coefficient mu, in the drawing force's friction terms 2 (f mu) BHF and exp((f mu) pi / 2) (1 = the
       nominal forms; the contact pressure concentrates on the thickened rim and the die edge).
+    flange_thickening_memory: share of the flange's thickening that is plastic in the draw-in bookkeeping:
+      each increment of free thickening suppressed by the BHF it formed under and kept when the BHF rises
+      (0 = the mean flange thickness follows the present BHF; 1 = a flange thickened under a light holder
+      stays thick under a firm one, so the rim sits further in).
     holder_lift_suppression_exponent: p in the rim lift's suppression 1 / (1 + BHF / F_l)^p (1 = the
       flange's hyperbolic form; large p with F_l = p F_e tends to exp(-BHF / F_e)). Observation only.
     holder_lift_suppression_kN: F_l, BHF at which the rim thickening that lifts the holder is halved (the
@@ -212,6 +216,7 @@ class CalibrationConfig:
     holder_lift_suppression_exponent: float = 5.83648
     die_bending_onset_deg: float = 40.4874
     contact_friction_factor: float = 1.12336
+    flange_thickening_memory: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -438,6 +443,7 @@ def _validate(cfg: ProcessConfig) -> None:
     _require(c.flange_tilt_stroke_mm > 0, "calibration.flange_tilt_stroke_mm", "must be > 0")
     _require(0 <= c.holder_seating_mm <= 1, "calibration.holder_seating_mm", "must be in [0, 1]")
     _require(0 <= c.holder_lift_memory <= 1, "calibration.holder_lift_memory", "must be in [0, 1]")
+    _require(0 <= c.flange_thickening_memory <= 1, "calibration.flange_thickening_memory", "must be in [0, 1]")
     _require(0 <= c.holder_lift_pressure_exponent <= 3, "calibration.holder_lift_pressure_exponent",
              "must be in [0, 3]")
     _require(c.holder_lift_suppression_kN > 0, "calibration.holder_lift_suppression_kN", "must be > 0")
@@ -731,6 +737,8 @@ class _State:
     peak_force_N: np.ndarray  # (n,)
     flange_tilt_mm: np.ndarray  # (n,) tilt lift of the flange (observation only)
     rim_kept_lift_mm: np.ndarray  # (n,) rim thickening kept from the BHF it formed under (observation only)
+    flange_free_excess_mm: np.ndarray  # (n,) mean flange thickening without a holder, now
+    flange_kept_excess_mm: np.ndarray  # (n,) mean flange thickening kept from the BHF it formed under
     last_observation: np.ndarray  # (n, 4) noise-free observation; frozen once an episode has failed
 
     def take(self, idx: np.ndarray | slice) -> _State:
@@ -758,6 +766,8 @@ def _initial_state(model: _Model, friction: np.ndarray) -> _State:
         peak_force_N=np.zeros(n),
         flange_tilt_mm=np.zeros(n),
         rim_kept_lift_mm=np.zeros(n),
+        flange_free_excess_mm=np.zeros(n),
+        flange_kept_excess_mm=np.zeros(n),
         last_observation=_pre_observation(model.cfg, n),
     )
     _update_demand(model, st)
@@ -904,9 +914,16 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         R_new = R_o
         volume = math.pi * (R0 ** 2 - st.entry_origin ** 2) * s0
         bhf_end = bhf_start + (bhf_target_kN - bhf_start) * (j + 1) / k
+        memory = c.flange_thickening_memory
+        origin_mid = 0.5 * (R0 + st.entry_origin)
+        suppression = 1.0 / (1.0 + bhf_end / c.thickening_suppression_kN)
         for _ in range(3):
-            t_mean = _thickening(model, 0.5 * (R0 + st.entry_origin), 0.5 * (R_new + r_e), bhf_end)
+            free_excess = _thickening(model, origin_mid, 0.5 * (R_new + r_e), np.zeros_like(bhf_end)) - s0
+            kept_excess = st.flange_kept_excess_mm + (free_excess - st.flange_free_excess_mm) * suppression
+            t_mean = s0 + (1.0 - memory) * free_excess * suppression + memory * kept_excess
             R_new = np.sqrt(r_e ** 2 + volume / (math.pi * t_mean))
+        st.flange_free_excess_mm = np.where(alive, free_excess, st.flange_free_excess_mm)
+        st.flange_kept_excess_mm = np.where(alive, kept_excess, st.flange_kept_excess_mm)
         if c.holder_lift_memory > 0:
             grown = model.rim_free_thickening(R_new) - model.rim_free_thickening(R_o)
             st.rim_kept_lift_mm = np.where(alive, st.rim_kept_lift_mm + grown * model.rim_suppression(bhf, R_new),

@@ -436,6 +436,20 @@ def test_plastic_rim_thickening_outlasts_a_firmer_holder() -> None:
     assert np.all(plastic[3, 2:] < elastic[3, 2:])
 
 
+def test_a_flange_thickened_under_a_light_holder_stays_thick_and_draws_the_rim_further_in() -> None:
+    """flange_thickening_memory keeps the flange thickening formed under a light holder when the BHF
+    rises (the rim sits further in: more draw-in) and keeps a firm holder's thinner flange when it falls;
+    a constant BHF draws in the same."""
+    schedules = np.array([[1, 1, 1, 1, 1], [6, 6, 6, 6, 6], [6, 6, 1, 1, 6], [6, 6, 6, 1, 1]])
+    elastic = simulate_schedules(schedules, 0.028, hand_fit())["rim_draw_in_mm"]
+    plastic = simulate_schedules(schedules, 0.028, hand_fit({"flange_thickening_memory": 1.0}))["rim_draw_in_mm"]
+    np.testing.assert_allclose(plastic[:2], elastic[:2], atol=0.01)  # (the stage-1 ramp from 10 kN)
+    assert plastic[2] > elastic[2] + 0.02  # light in mid-stroke, firm at the end: the thickening stays
+    assert plastic[3] < elastic[3] - 0.02  # firm, then light late: the flange stays thinner
+    with pytest.raises(ConfigError, match="calibration.flange_thickening_memory"):
+        hand_fit({"flange_thickening_memory": 1.5})
+
+
 def test_a_narrowing_flange_under_pressure_lifts_the_holder_less_late_in_the_stroke() -> None:
     """holder_lift_pressure_exponent = 1 suppresses the rim lift by the holder's pressure: the same BHF
     on a narrower flange flattens it more, so late stages lose more lift than early ones."""
