@@ -17,7 +17,9 @@ FE config, so the constants and the shared first stages cost nothing twice::
     nice -n 10 python bench/bench_policy_in_fe.py --cache ~/.cache/morl_control/fem --jobs 2
     python bench/bench_policy_in_fe.py --seeds 1 --weights 5,5 --frictions 0.028   # one part
 
-Writes bench/results/policy_in_fe.json (``--out``) with the machine (``bench/machine.py``).
+Writes bench/results/policy_in_fe.json (``--out``) with the machine (``bench/machine.py``). ``--merge``
+keeps the frictions that file holds and this run does not press, where it was trained the same way (the
+same process, learner, FE config, episodes, seeds and weights): one friction at a time fills one file.
 """
 from __future__ import annotations
 
@@ -93,6 +95,26 @@ def shown_path(path: str) -> str:
     return resolved.relative_to(REPO).as_posix() if resolved.is_relative_to(REPO) else str(path)
 
 
+# What makes two runs' policies the same: a merged file holds only results trained alike.
+MERGE_KEYS = ("process_config", "learner_config", "fem_fingerprint", "episodes", "seeds", "weights")
+
+
+def merged(earlier: dict[str, Any], results: dict[str, Any]) -> dict[str, Any]:
+    """`results` with the frictions of `earlier` it lacks (ValueError, naming the first difference, where
+    the two were not trained alike). The wall and training times stay this run's; each friction keeps
+    its own ``wall_s`` and ``ccx_solves``."""
+    for key in MERGE_KEYS:
+        if earlier.get(key) != json.loads(json.dumps(results[key])):  # as the file holds it
+            raise ValueError(f"--merge: the file's {key} differs from this run's ({earlier.get(key)!r} "
+                             f"against {results[key]!r})")
+    out = dict(results)
+    out["results"] = {**{k: v for k, v in earlier.get("results", {}).items() if k not in results["results"]},
+                      **results["results"]}
+    out["results"] = dict(sorted(out["results"].items()))
+    out["frictions"] = sorted({*map(float, earlier.get("frictions", [])), *map(float, results["frictions"])})
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", nargs="+", type=parse_weight_pair, default=list(WEIGHTS))
@@ -108,6 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--cache", default=None, help="FE result cache directory (default $MORL_FEM_CACHE)")
     parser.add_argument("--jobs", type=int, default=2, help="prefixes solved at once (one per core)")
     parser.add_argument("--out", default=str(RESULTS))
+    parser.add_argument("--merge", action="store_true",
+                        help="keep the other frictions of --out where it was trained the same way")
     args = parser.parse_args(argv)
     log = print
 
@@ -121,6 +145,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             fem.validate_schedule([fem_config.process.pre_stage_bhf_kN], friction, fem_config)
         if fem.ccx_executable(fem_config) is None:
             raise fem.FemError(f"CalculiX '{fem_config.solver.executable}' not found (apt-get install calculix-ccx)")
+        earlier = None
+        if args.merge and Path(args.out).exists():
+            try:
+                earlier = json.loads(Path(args.out).read_text(encoding="utf-8"))
+            except ValueError as exc:
+                raise ValueError(f"--merge: {args.out} is not a result file ({exc})") from exc
+        if earlier is not None:  # checked before the training, not after hours of solving
+            merged(earlier, {"process_config": shown_path(args.process_config),
+                             "learner_config": learner_config.to_dict(), "fem_fingerprint": fem_config.fingerprint(),
+                             "episodes": args.episodes, "seeds": list(range(100, 100 + args.seeds)),
+                             "weights": [list(w) for w in args.weights], "frictions": [], "results": {}})
     except (ValueError, fem.FemError, OSError) as exc:  # the config errors are ValueErrors
         print(f"bench_policy_in_fe: {exc}", file=sys.stderr)
         return 2
@@ -181,6 +216,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                      + sum(p.simulator.solves for p in processes)}
     pool.shutdown()
     results["wall_s"] = time.perf_counter() - start
+    if earlier is not None:
+        results = merged(earlier, results)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(with_machine(results), indent=1) + "\n", encoding="utf-8")

@@ -64,3 +64,36 @@ def test_a_bad_learner_config_is_one_line_and_exit_status_2(tmp_path, capsys):
     assert _bench().main(["--learner-config", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "action_input" in err
+
+
+def _result(frictions, process_config="config/process.yaml", seeds=(100,)):
+    return {"process_config": process_config, "learner_config": {"hidden_layers": [[5], [10, 10]]},
+            "fem_fingerprint": "f", "episodes": 1000, "seeds": list(seeds), "weights": [[5.0, 5.0]],
+            "frictions": list(frictions), "train_s": 1.0, "wall_s": 2.0,
+            "results": {f"mu_{mu:.3f}": {"weights": {"w_5_5": {"policy_fe_h": [mu]}}, "wall_s": mu}
+                        for mu in frictions}}
+
+
+def test_merging_keeps_the_other_frictions_of_policies_trained_alike():
+    bench = _bench()
+    earlier, now = _result([0.028, 0.056]), _result([0.056])
+    now["results"]["mu_0.056"]["weights"]["w_5_5"]["policy_fe_h"] = [9.0]
+    now["learner_config"] = {"hidden_layers": ((5,), (10, 10))}  # tuples, as LearnerConfig.to_dict gives them
+    out = bench.merged(earlier, now)
+    assert out["frictions"] == [0.028, 0.056]
+    assert out["results"]["mu_0.028"] == earlier["results"]["mu_0.028"]
+    assert out["results"]["mu_0.056"]["weights"]["w_5_5"]["policy_fe_h"] == [9.0]  # this run's own
+    assert out["wall_s"] == now["wall_s"]
+    for changed in (_result([0.056], process_config="config/process_handfit.yaml"), _result([0.056], seeds=(100, 101))):
+        with pytest.raises(ValueError, match="--merge: the file's (process_config|seeds) differs"):
+            bench.merged(earlier, changed)
+
+
+def test_merging_into_a_file_that_is_not_json_is_one_line_and_exit_status_2(tmp_path, capsys):
+    out = tmp_path / "policy_in_fe.json"
+    out.write_text("{not json")
+    if _bench().fem.ccx_executable(_bench().fem.FemConfig()) is None:
+        pytest.skip("the bench checks for CalculiX first")
+    assert _bench().main(["--merge", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"--merge: {out} is not a result file" in err
