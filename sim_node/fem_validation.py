@@ -454,7 +454,7 @@ CALIBRATION_BOUNDS = {
     "contact_friction_factor": (0.5, 6.0),
     "flange_tilt_stroke_mm": (0.2, 20.0), "holder_seating_mm": (0.0, 0.01),
     "holder_lift_memory": (0.0, 1.0), "holder_lift_pressure_exponent": (0.0, 2.0),
-    "flange_thickening_memory": (0.0, 1.0),
+    "flange_thickening_memory": (0.0, 1.0), "thickening_friction_factor": (0.0, 100.0),
 }
 
 

@@ -153,6 +153,9 @@ class CalibrationConfig:
     contact_support_MPa: linear strain hardening added to the flow curve of stretched rings
       (through-thickness contact pressure and punch friction stabilise thinning beyond Considere).
     thickening_suppression_kN: BHF at which flange thickening is halved (t - s0 scales 1/(1+F/F_ref)).
+    thickening_friction_factor: k in the suppression's friction share, 1 / (1 + F (1 + k mu) / F_ref): the
+      holder's friction adds radial tension to the flange, which shifts its strain from thickening to
+      radial stretching (0 = the BHF alone).
     stroke_offset_mm: punch travel taken up before the blank conforms to the tools (elastic/seating).
     depth_factor: cup depth gained per mm of punch travel beyond the offset (tool/press compliance and
       the blank not conforming fully to the tool profile).
@@ -217,6 +220,7 @@ class CalibrationConfig:
     die_bending_onset_deg: float = 40.4874
     contact_friction_factor: float = 1.12336
     flange_thickening_memory: float = 0.0
+    thickening_friction_factor: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -451,6 +455,8 @@ def _validate(cfg: ProcessConfig) -> None:
              "must be in (0, 100]")
     _require(0 <= c.die_bending_onset_deg <= 90, "calibration.die_bending_onset_deg", "must be in [0, 90]")
     _require(c.contact_friction_factor > 0, "calibration.contact_friction_factor", "must be > 0")
+    _require(0 <= c.thickening_friction_factor <= 1000, "calibration.thickening_friction_factor",
+             "must be in [0, 1000]")
     _require(0 < nu.substep_mm <= 5, "numerics.substep_mm", "must be in (0, 5]")
     _require(nu.punch_radius_elements >= 1, "numerics.punch_radius_elements", "must be >= 1")
     _require(nu.wall_elements >= 2, "numerics.wall_elements", "must be >= 2")
@@ -613,7 +619,8 @@ class _Model:
 
     def rim_free_thickening(self, rim_radius: np.ndarray) -> np.ndarray:
         """Thickening (mm) of the rim material at `rim_radius` without a holder."""
-        return _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, np.zeros_like(rim_radius)) - self.s0
+        no_holder = np.zeros_like(rim_radius)
+        return _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, no_holder, 0.0) - self.s0
 
     def rim_suppression(self, bhf_kN: np.ndarray, rim_radius: np.ndarray) -> np.ndarray:
         """Share of the rim's free thickening left under the holder: 1 / (1 + F_eff / F_l)^p, with the
@@ -785,11 +792,17 @@ def _update_demand(model: _Model, st: _State, column: int | None = None) -> None
     st.ring_demand[:, cols] = np.where(live & (vol > 0), factor / capacity, 0.0)
 
 
-def _thickening(model: _Model, origin: np.ndarray, radius: np.ndarray, bhf_kN: np.ndarray) -> np.ndarray:
+def _thickening_suppression(model: _Model, bhf_kN: np.ndarray, friction: np.ndarray | float) -> np.ndarray:
+    """Share of the flange's free thickening left under the holder: 1 / (1 + F_BH (1 + k mu) / F_ref)."""
+    c = model.cfg.calibration
+    return 1.0 / (1.0 + bhf_kN * (1.0 + c.thickening_friction_factor * friction) / c.thickening_suppression_kN)
+
+
+def _thickening(model: _Model, origin: np.ndarray, radius: np.ndarray, bhf_kN: np.ndarray,
+                friction: np.ndarray | float) -> np.ndarray:
     """Flange thickness of material from original radius `origin` now at `radius`, under the BHF."""
     free = model.s0 * (1.0 + model.cfg.calibration.flange_thickening_factor * (np.sqrt(origin / radius) - 1.0))
-    suppression = 1.0 / (1.0 + bhf_kN / model.cfg.calibration.thickening_suppression_kN)
-    return model.s0 + (free - model.s0) * suppression
+    return model.s0 + (free - model.s0) * _thickening_suppression(model, bhf_kN, friction)
 
 
 def _ring_response(model: _Model, demand: np.ndarray, g: np.ndarray, E: np.ndarray,
@@ -839,7 +852,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         alive = ~st.failed
         # --- drawing force from the flange at the current state
         rho_e, R_o = st.entry_origin, st.rim_radius
-        s_e = _thickening(model, rho_e, np.full_like(rho_e, r_e), bhf)
+        s_e = _thickening(model, rho_e, np.full_like(rho_e, r_e), bhf, mu)
         eps_entry = np.log(rho_e / r_e)
         eps_rim = np.log(R0 / R_o)
         sigma_fm = 0.5 * (model.flow_stress(eps_entry) + model.flow_stress(eps_rim))
@@ -916,9 +929,9 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         bhf_end = bhf_start + (bhf_target_kN - bhf_start) * (j + 1) / k
         memory = c.flange_thickening_memory
         origin_mid = 0.5 * (R0 + st.entry_origin)
-        suppression = 1.0 / (1.0 + bhf_end / c.thickening_suppression_kN)
+        suppression = _thickening_suppression(model, bhf_end, mu)
         for _ in range(3):
-            free_excess = _thickening(model, origin_mid, 0.5 * (R_new + r_e), np.zeros_like(bhf_end)) - s0
+            free_excess = _thickening(model, origin_mid, 0.5 * (R_new + r_e), np.zeros_like(bhf_end), 0.0) - s0
             kept_excess = st.flange_kept_excess_mm + (free_excess - st.flange_free_excess_mm) * suppression
             t_mean = s0 + (1.0 - memory) * free_excess * suppression + memory * kept_excess
             R_new = np.sqrt(r_e ** 2 + volume / (math.pi * t_mean))

@@ -486,6 +486,20 @@ def test_a_stronger_contact_friction_makes_the_draw_in_more_sensitive_to_frictio
         hand_fit({"contact_friction_factor": 0.0})
 
 
+def test_holder_friction_that_suppresses_thickening_draws_in_less_without_thinning_the_wall() -> None:
+    """thickening_friction_factor lets the holder's friction suppress the flange's thickening: at zero
+    friction it does nothing; with friction the flange stays thinner, so the rim draws in less, while the
+    drawing tension, and with it the wall's thinnest point, hardly moves."""
+    nominal, frictional = hand_fit(), hand_fit({"thickening_friction_factor": 10.0})
+    frictionless = [simulate_schedules(CONSTANT[:4], 0.0, c)["rim_draw_in_mm"] for c in (nominal, frictional)]
+    np.testing.assert_array_equal(*frictionless)
+    at = [simulate_schedules(CONSTANT[:4], 0.056, c) for c in (nominal, frictional)]
+    assert np.all(at[1]["rim_draw_in_mm"] < at[0]["rim_draw_in_mm"] - 0.05)
+    np.testing.assert_allclose(at[1]["min_thickness_mm"], at[0]["min_thickness_mm"], atol=0.02)
+    with pytest.raises(ValueError, match="calibration.thickening_friction_factor"):
+        hand_fit({"thickening_friction_factor": -1.0})
+
+
 def test_blocked_integration_of_large_batches_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:
     import sim_node.process as process
 
