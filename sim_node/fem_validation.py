@@ -280,17 +280,22 @@ def _part_key(friction: float, actions: Sequence[int], radial: int, thickness: i
     return round(float(friction), 6), tuple(int(a) for a in actions), int(radial), int(thickness)
 
 
-def _plans_so_far(meta_path: Path, plan: dict[str, Any]) -> dict[str, Any]:
-    """Every plan the dataset's runs come from, by name (the reference plan has none), with `plan` (this
-    invocation's) replacing an earlier one of its name; `meta.json`'s `plan` is the latest alone."""
+def _plans_so_far(meta_path: Path, plan: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """Every plan the dataset's runs come from, by name (the reference plan has none): per name the
+    distinct plans in the order they were first used, `plan` (this invocation's) included; `meta.json`'s
+    `plan` is the latest alone."""
     try:
         previous = json.loads(meta_path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         previous = {}
-    plans = dict(previous.get("plans") or {})
+    plans: dict[str, list[dict[str, Any]]] = {}
+    for name, entries in (previous.get("plans") or {}).items():
+        plans[name] = [e for e in (entries if isinstance(entries, list) else [entries]) if isinstance(e, dict)]
     for entry in (previous.get("plan"), plan):
         if isinstance(entry, dict):
-            plans[str(entry.get("name", "reference"))] = entry
+            same_name = plans.setdefault(str(entry.get("name", "reference")), [])
+            if entry not in same_name:
+                same_name.append(entry)
     return plans
 
 

@@ -843,7 +843,11 @@ def test_dataset_producer_solves_only_the_runs_it_is_told(tmp_path):
     fv.produce_dataset(tmp_path / "fe", limit=0, cache_dir=tmp_path / "cache", config=config, log=lambda _: None,
                        plan=[], plan_info={"name": "decisions"})
     meta = json.loads((tmp_path / "fe" / "meta.json").read_text())  # the latest plan, and every plan so far
-    assert meta["plan"] == {"name": "decisions"} and meta["plans"]["reference"]["only"] == only
+    assert meta["plan"] == {"name": "decisions"} and meta["plans"]["reference"][0]["only"] == only
+    fv.produce_dataset(tmp_path / "fe", limit=0, cache_dir=tmp_path / "cache", config=config, log=lambda _: None,
+                       plan=[], plan_info={"name": "decisions", "only": "light"})
+    meta = json.loads((tmp_path / "fe" / "meta.json").read_text())  # another decisions plan: both are kept
+    assert meta["plans"]["decisions"] == [{"name": "decisions"}, {"name": "decisions", "only": "light"}]
     # A part the dataset holds under another plan's id is not solved or recorded twice; another mesh is.
     same_part = fv.PlannedRun("rival_33333_mu0.028", "rival", (3,) * 5, 0.028)
     finer = fv.PlannedRun("fine_33333_mu0.028", "mesh_check", (3,) * 5, 0.028, (("radial_elements", 100),))
