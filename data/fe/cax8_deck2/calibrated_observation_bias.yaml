@@ -10,7 +10,7 @@ calibration: {flange_resistance_factor: 0.8010240610588383, bending_factor: 2.43
   holder_seating_mm: 0.0017313136569095707, holder_lift_memory: 0.41499236968170006,
   holder_lift_pressure_exponent: 0.7411105934969869, holder_lift_suppression_kN: 1972.131856855568,
   holder_lift_suppression_exponent: 5.836478749171638, die_bending_onset_deg: 40.48742965786058,
-  contact_friction_factor: 1.1233637370196985}
+  contact_friction_factor: 1.1233637370196985, flange_thickening_memory: 0.0, thickening_friction_factor: 0.0}
 observation_bias:
   punch_force_N: [-2028.84, 7209.86, -9092.41, -6677.48, -5078.84]
   blank_infeed_mm: [0.00972251, 0.0148203, 0.274862, -0.0906683, -0.114093]
