@@ -145,6 +145,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             fem.validate_schedule([fem_config.process.pre_stage_bhf_kN], friction, fem_config)
         if fem.ccx_executable(fem_config) is None:
             raise fem.FemError(f"CalculiX '{fem_config.solver.executable}' not found (apt-get install calculix-ccx)")
+        trained_as = {"process_config": shown_path(args.process_config), "learner_config": learner_config.to_dict(),
+                      "fem_fingerprint": fem_config.fingerprint(), "episodes": args.episodes,
+                      "seeds": list(range(100, 100 + args.seeds)), "weights": [list(w) for w in args.weights]}
         earlier = None
         if args.merge and Path(args.out).exists():
             try:
@@ -152,10 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             except ValueError as exc:
                 raise ValueError(f"--merge: {args.out} is not a result file ({exc})") from exc
         if earlier is not None:  # checked before the training, not after hours of solving
-            merged(earlier, {"process_config": shown_path(args.process_config),
-                             "learner_config": learner_config.to_dict(), "fem_fingerprint": fem_config.fingerprint(),
-                             "episodes": args.episodes, "seeds": list(range(100, 100 + args.seeds)),
-                             "weights": [list(w) for w in args.weights], "frictions": [], "results": {}})
+            merged(earlier, {**trained_as, "frictions": [], "results": {}})
     except (ValueError, fem.FemError, OSError) as exc:  # the config errors are ValueErrors
         print(f"bench_policy_in_fe: {exc}", file=sys.stderr)
         return 2
@@ -167,7 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             list(pool.map(lambda a: simulator.simulate_actions(a, friction), prefixes))
         return prefetch
 
-    seeds = list(range(100, 100 + args.seeds))
+    seeds = trained_as["seeds"]
     weights = np.repeat(np.asarray(args.weights, dtype=float), args.seeds, axis=0)  # weight-major
     learner = BatchedMorlNfq(learner_config, len(weights), weights, seed=seeds * len(args.weights),
                              normalizer=StateNormalizer.from_process_config(process))
@@ -176,10 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     train_lockstep([Group("default", "beta_3_15", process, learner, weights)], args.episodes, seed=7, log=log)
     train_s = time.perf_counter() - start
     results: dict[str, Any] = {
-        "process_config": shown_path(args.process_config), "learner_config": learner_config.to_dict(),
-        "fem_config": fem_config.to_dict(),
-        "fem_fingerprint": fem_config.fingerprint(), "solver": fem.ccx_version(fem_config),
-        "episodes": args.episodes, "seeds": seeds, "weights": [list(w) for w in args.weights],
+        **trained_as, "fem_config": fem_config.to_dict(), "solver": fem.ccx_version(fem_config),
         "frictions": args.frictions, "train_s": train_s, "results": {}}
     for friction in args.frictions:
         t0, solves_before = time.perf_counter(), simulator.solves

@@ -619,8 +619,7 @@ class _Model:
 
     def rim_free_thickening(self, rim_radius: np.ndarray) -> np.ndarray:
         """Thickening (mm) of the rim material at `rim_radius` without a holder."""
-        no_holder = np.zeros_like(rim_radius)
-        return _thickening(self, np.full_like(rim_radius, self.R0), rim_radius, no_holder, 0.0) - self.s0
+        return _free_thickening(self, np.full_like(rim_radius, self.R0), rim_radius)
 
     def rim_suppression(self, bhf_kN: np.ndarray, rim_radius: np.ndarray) -> np.ndarray:
         """Share of the rim's free thickening left under the holder: 1 / (1 + F_eff / F_l)^p, with the
@@ -798,11 +797,15 @@ def _thickening_suppression(model: _Model, bhf_kN: np.ndarray, friction: np.ndar
     return 1.0 / (1.0 + bhf_kN * (1.0 + c.thickening_friction_factor * friction) / c.thickening_suppression_kN)
 
 
+def _free_thickening(model: _Model, origin: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Thickening (mm) of flange material from original radius `origin` now at `radius`, without a holder."""
+    return model.s0 * model.cfg.calibration.flange_thickening_factor * (np.sqrt(origin / radius) - 1.0)
+
+
 def _thickening(model: _Model, origin: np.ndarray, radius: np.ndarray, bhf_kN: np.ndarray,
                 friction: np.ndarray | float) -> np.ndarray:
     """Flange thickness of material from original radius `origin` now at `radius`, under the BHF."""
-    free = model.s0 * (1.0 + model.cfg.calibration.flange_thickening_factor * (np.sqrt(origin / radius) - 1.0))
-    return model.s0 + (free - model.s0) * _thickening_suppression(model, bhf_kN, friction)
+    return model.s0 + _free_thickening(model, origin, radius) * _thickening_suppression(model, bhf_kN, friction)
 
 
 def _ring_response(model: _Model, demand: np.ndarray, g: np.ndarray, E: np.ndarray,
@@ -931,7 +934,7 @@ def _advance_block(model: _Model, st: _State, stage: int, bhf_target_kN: np.ndar
         origin_mid = 0.5 * (R0 + st.entry_origin)
         suppression = _thickening_suppression(model, bhf_end, mu)
         for _ in range(3):
-            free_excess = _thickening(model, origin_mid, 0.5 * (R_new + r_e), np.zeros_like(bhf_end), 0.0) - s0
+            free_excess = _free_thickening(model, origin_mid, 0.5 * (R_new + r_e))
             kept_excess = st.flange_kept_excess_mm + (free_excess - st.flange_free_excess_mm) * suppression
             t_mean = s0 + (1.0 - memory) * free_excess * suppression + memory * kept_excess
             R_new = np.sqrt(r_e ** 2 + volume / (math.pi * t_mean))
