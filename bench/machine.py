@@ -1,7 +1,9 @@
 """The machine a benchmark runs on, as JSON-ready data.
 
 A benchmark stores it under ``"machine"`` in its ``bench/results/<name>.json`` so that
-``bench/report.py`` can say, in docs/benchmarks.md, where each figure was measured::
+``bench/report.py`` can say, in docs/benchmarks.md, where each figure was measured, and under ``"code"``
+the commit it started from (taken when a benchmark imports this module: a learned policy can change
+with round-off, so a result is reproducible only from its own code)::
 
     from machine import with_machine          # bench scripts run as `python bench/bench_x.py`
     RESULTS.write_text(json.dumps(with_machine(results), indent=1))
@@ -13,11 +15,15 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 NOT_INSTALLED = "not installed"
+REPO = Path(__file__).resolve().parents[1]
+# Paths a benchmark writes or documents: changes there do not make its code differ from the commit.
+NOT_CODE = (":(exclude)bench/results", ":(exclude)results", ":(exclude)*.md")
 
 
 def _version(distribution: str) -> str:
@@ -69,14 +75,33 @@ def machine_info() -> dict[str, Any]:
     }
 
 
+def code_revision(repo: Path = REPO) -> dict[str, Any]:
+    """The checkout's commit and whether its code differs from it (``modified``; results and docs do not
+    count); ``{"commit": "unknown", "modified": None}`` outside a git checkout or without git."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=30,
+                              check=True).stdout.strip()
+    try:
+        commit = git("rev-parse", "HEAD")
+        modified = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", *NOT_CODE))
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": "unknown", "modified": None}
+    return {"commit": commit, "modified": modified}
+
+
+CODE_AT_START = code_revision()  # a benchmark imports this module as it starts
+
+
 def with_machine(results: dict[str, Any]) -> dict[str, Any]:
-    """A copy of ``results`` with ``"machine"`` set to this machine; a machine already recorded is kept."""
+    """A copy of ``results`` with ``"machine"`` set to this machine and ``"code"`` to the commit the
+    benchmark started from; a machine or code already recorded is kept."""
     out = dict(results)
     out.setdefault("machine", machine_info())
+    out.setdefault("code", dict(CODE_AT_START))
     return out
 
 
 if __name__ == "__main__":
     import json
 
-    print(json.dumps(machine_info(), indent=1))
+    print(json.dumps({"machine": machine_info(), "code": CODE_AT_START}, indent=1))

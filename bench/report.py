@@ -296,6 +296,15 @@ def describe_machine(data: Any) -> str:
     return NOT_RECORDED + (f" (recorded: {', '.join(hints)})" if hints else "")
 
 
+def describe_code(data: Any) -> str:
+    """The commit a results file's benchmark started from (``bench/machine.py``'s ``"code"``), or ""."""
+    code = data.get("code") if isinstance(data, dict) else None
+    if not isinstance(code, dict) or not code.get("commit"):
+        return ""
+    shown = f"commit {str(code['commit'])[:12]}"
+    return shown + (" with local changes" if code.get("modified") else "")
+
+
 @dataclass
 class ResultsFile:
     name: str
@@ -333,6 +342,8 @@ def render(files: list[ResultsFile], out: Path) -> str:
         "benchmark (`make bench` runs them all) prints its figures and writes its JSON; rerun the report",
         "afterwards (`python bench/report.py --check` tells whether this page is up to date). Single figures",
         "from a shared machine vary between runs; ratios measured side by side in one run are the robust part.",
+        "A file's section names the commit its benchmark started from where the file records it (a learned",
+        "policy can change with the model's round-off, so a learning result is reproduced from its own commit).",
         "",
         "## Where each figure was measured",
         "",
@@ -363,9 +374,10 @@ def render(files: list[ResultsFile], out: Path) -> str:
             lines += [f"Not read: {f.error}.", ""]
             continue
         rows = flatten(f.data)
+        lines += [f"Measured on: {describe_machine(f.data)}.", ""]
+        if describe_code(f.data):
+            lines += [f"Code: {describe_code(f.data)}.", ""]
         lines += [
-            f"Measured on: {describe_machine(f.data)}.",
-            "",
             f"<details><summary>{len(rows)} figures</summary>",
             "",
             "| figure | value |",

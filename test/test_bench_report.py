@@ -60,6 +60,9 @@ def test_the_page_lists_every_results_file_with_its_machine(tmp_path):
     assert "| `latency_ms` | 0.61 |" in bare and "| `nested.count` | 3 |" in bare
     here = page.split("### measured_here (", 1)[1].split("\n### ", 1)[0]
     assert "| `speed_per_s` | 123,457 |" in here and "a series of 40 entries" in here
+    commit = machine.CODE_AT_START["commit"]
+    assert commit == "unknown" or f"Code: commit {commit[:12]}" in here
+    assert "Code:" not in bare
 
 
 def test_check_tells_whether_the_page_matches_the_results(tmp_path):
@@ -99,3 +102,31 @@ def test_machine_info_names_cpu_cores_and_versions():
     kept = machine.with_machine({"machine": "recorded elsewhere", "x": 1})
     assert kept["machine"] == "recorded elsewhere"
     assert machine.with_machine({"x": 1})["machine"] == info
+
+
+def test_a_result_names_the_commit_its_code_ran_from(tmp_path):
+    machine = _load("machine")
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(tmp_path), *args], capture_output=True, text=True, check=True,
+                              timeout=30).stdout.strip()
+    if shutil.which("git") is None:
+        assert machine.code_revision(tmp_path) == {"commit": "unknown", "modified": None}
+        return
+    assert machine.code_revision(tmp_path) == {"commit": "unknown", "modified": None}  # no checkout yet
+    git("init", "-q")
+    (tmp_path / "bench" / "results").mkdir(parents=True)
+    (tmp_path / "sim.py").write_text("X = 1\n")
+    (tmp_path / "bench" / "results" / "a.json").write_text("{}\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "code")
+    head = git("rev-parse", "HEAD")
+    assert machine.code_revision(tmp_path) == {"commit": head, "modified": False}
+    (tmp_path / "bench" / "results" / "a.json").write_text('{"x": 1}\n')  # a result written: same code
+    assert machine.code_revision(tmp_path)["modified"] is False
+    (tmp_path / "sim.py").write_text("X = 2\n")
+    assert machine.code_revision(tmp_path) == {"commit": head, "modified": True}
+    recorded = machine.with_machine({"x": 1})["code"]  # this checkout's commit, taken at import
+    assert recorded == machine.CODE_AT_START
+    assert recorded["commit"] == machine.code_revision(machine.REPO)["commit"]
+    assert machine.with_machine({"code": {"commit": "abc"}})["code"] == {"commit": "abc"}
