@@ -375,8 +375,9 @@ def render(files: list[ResultsFile], out: Path) -> str:
             continue
         rows = flatten(f.data)
         lines += [f"Measured on: {describe_machine(f.data)}.", ""]
-        if describe_code(f.data):
-            lines += [f"Code: {describe_code(f.data)}.", ""]
+        code = describe_code(f.data)
+        if code:
+            lines += [f"Code: {code}.", ""]
         lines += [
             f"<details><summary>{len(rows)} figures</summary>",
             "",
