@@ -1026,7 +1026,7 @@ class FemSimulator:
         hit = self.cached(prefix, friction)
         if hit is not None:
             self.cache_hits += 1
-            return hit
+            return self.torn_before_the_solver_stopped(hit)
         self.solves += 1
         outcome = run_ccx(build_input_deck(prefix, friction, self.config), self.workdir, self.config)
         note = ""
@@ -1052,6 +1052,7 @@ class FemSimulator:
             failed = FemResult(prefix, float(friction), np.full((len(prefix) + 1, 4), np.nan), math.nan, math.nan,
                                True, message, outcome.wall_s, outcome.increments, len(prefix) == self.config.n_stages,
                                transient=outcome.transient, solver_note=note)
+            failed = self.torn_before_the_solver_stopped(failed)
             if not failed.transient:  # a run stopped from outside may well finish when left alone
                 self.store(failed)
             return failed
@@ -1063,6 +1064,29 @@ class FemSimulator:
             result.max_punch_penetration_mm = punch_penetration(blocks, self.config, model, length + 1.0).max_mm
             self.store(result)
         assert result is not None
+        return result
+
+    def torn_before_the_solver_stopped(self, result: FemResult) -> FemResult:
+        """A solve that stopped without a result, after its last finished stage had already failed the
+        part by the criterion, is that torn part: the measures of that stage, NaN observations for the
+        stages after it, and both messages (a necked wall is where the solver gives up). Any other
+        result is returned as it is."""
+        if not result.failed or result.transient or math.isfinite(result.rim_draw_in_mm):
+            return result
+        prefix = result.bhf_schedule_kN
+        for length in range(len(prefix) - 1, 0, -1):  # the longest finished prefix decides
+            done = self.cached(prefix[:length], result.friction)
+            if done is None or not math.isfinite(done.rim_draw_in_mm):
+                continue
+            if not done.failed:
+                return result
+            rows = np.full((len(prefix) + 1, 4), np.nan)
+            rows[:length + 1] = done.observations
+            rows[:, 3] = [self.config.process.pre_stage_bhf_kN, *prefix]
+            return dataclasses.replace(
+                result, observations=rows, rim_draw_in_mm=done.rim_draw_in_mm,
+                min_thickness_mm=done.min_thickness_mm, max_punch_penetration_mm=done.max_punch_penetration_mm,
+                message=f"torn in stage {length} ({done.message}); {result.message} in stage {length + 1}")
         return result
 
     def _store_completed_prefixes(self, dat_text: str, prefix: list[float], friction: float, note: str = "") -> int:

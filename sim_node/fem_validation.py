@@ -613,9 +613,14 @@ def trend_table(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray]) -> 
             continue
         for name, get in quantities.items():
             y_fe, y_fast = get(fe)[sel], np.asarray(get(fast))[sel]
-            s_fe, s_fast = _slope(x, y_fe), _slope(x, y_fast)
-            spread = float(np.ptp(get(fe)[constant])) if constant.any() else 0.0
-            run = float(np.ptp(x))
+            # a part torn before the solver stopped has no observations after the torn stage
+            known = np.isfinite(y_fe) & np.isfinite(y_fast)
+            if len(set(x[known].tolist())) < 2:
+                continue
+            s_fe, s_fast = _slope(x[known], y_fe[known]), _slope(x[known], y_fast[known])
+            values = get(fe)[constant]
+            spread = float(np.nanmax(values) - np.nanmin(values)) if np.isfinite(values).any() else 0.0
+            run = float(np.ptp(x[known]))
             both_flat = sign(s_fe, spread, run) == 0 and sign(s_fast, spread, run) == 0
             out.append({"variable": variable, fixed: value, "quantity": name, "fe_slope": s_fe,
                         "fast_slope": s_fast, "agrees": bool(both_flat or np.sign(s_fe) == np.sign(s_fast))})

@@ -460,6 +460,33 @@ def test_stages_finished_before_a_crash_are_kept(tmp_path):
     assert sim.cached([40.0, 60.0], 0.028).failed  # the failure itself is remembered too
 
 
+def test_a_part_torn_before_the_solver_stops_is_a_torn_part(tmp_path):
+    # ccx finishes the seating and stage 1, then gives up in stage 2 (as it does once the wall necks).
+    # Where stage 1 already failed the part by the criterion, the part is torn, measured at stage 1;
+    # where stage 1 was intact, the stop says nothing about the part and the run stays unsolved.
+    exe = _fake_ccx(tmp_path, f'cp {DATA} job.dat\necho " *ERROR: increment size smaller than minimum"\nexit 201\n')
+    strict = fem.FemConfig.from_dict({"solver": {"executable": exe, "nice": 0}, "mesh": CAX4_MESH,
+                                      "process": {"stroke_mm": [2.0, 7.0], "max_thinning": 0.001}})
+    for config, torn in ((strict, True), (_fake_config(exe), False)):
+        sim = fem.FemSimulator(config, cache_dir=tmp_path / f"cache_{torn}")
+        result = sim.simulate([40.0, 60.0], 0.028)
+        first = sim.cached([40.0], 0.028)
+        assert result.failed and first is not None and first.failed == torn
+        assert "increment size smaller than minimum" in result.message
+        if torn:
+            assert result.message.startswith("torn in stage 1 (wall thinned to")
+            assert result.min_thickness_mm == first.min_thickness_mm < config.thickness_limit_mm
+            assert result.rim_draw_in_mm == first.rim_draw_in_mm
+            np.testing.assert_array_equal(result.observations[:2], first.observations)
+            assert np.isnan(result.observations[2, :3]).all() and result.observations[2, 3] == 60.0
+            assert result.rewards(config).tolist() == [0.0, 0.0]
+        else:
+            assert math.isnan(result.rim_draw_in_mm) and math.isnan(result.min_thickness_mm)
+        again = sim.simulate([40.0, 60.0], 0.028)  # from the cache, the same verdict
+        assert sim.solves == 1 and again.message == result.message
+        assert fv.solved({"rim_draw_in_mm": result.rim_draw_in_mm}) == torn  # counts in the validation
+
+
 def test_a_solve_that_crashes_ccx_is_solved_again_with_a_finer_increment(tmp_path):
     # the first run dies as ccx 2.20 does at some increments; the retry (its deck kept for the check) works
     decks = tmp_path / "decks"
