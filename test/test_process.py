@@ -269,13 +269,27 @@ def test_magnitudes_stay_in_the_reference_process_bands(random_runs: dict) -> No
 
 
 def test_the_default_matches_the_calculix_runs() -> None:
-    """On the intact parts of data/fe/cax8_deck2 (docs/fem.md) the default model's stage-end punch force
-    is within 12 %, the thinnest wall within 5 % and the rewards 1 point on average; the rim draw-in is
-    within 3 % on the runs it was fitted to and within 5 % on the runs held out of its fit."""
-    from sim_node.fem_validation import _array, fast_model_results, fitted_runs_of, load_runs, solved
+    """On data/fe/cax8_deck2 (docs/fem.md) the default model gives 90 % or more of the solved runs the
+    FE's failure verdict; on the parts both keep intact its stage-end punch force is within 12 %, the
+    thinnest wall within 5 % and the rewards 1 point on average; the rim draw-in is within 3 % on the
+    runs it was fitted to and within 5 % on the runs held out of its fit."""
+    from sim_node.fem_validation import (
+        _array,
+        failure_agreement,
+        fast_model_results,
+        fitted_runs_of,
+        intact_in_both,
+        load_runs,
+        solved,
+    )
 
     data = REPO / "data" / "fe" / "cax8_deck2"
-    rows = [r for r in load_runs(data) if solved(r) and not r["failed"]]
+    solved_runs = [r for r in load_runs(data) if solved(r) and r["kind"] != "mesh_check"]
+    fast_all = fast_model_results(solved_runs)
+    verdicts = failure_agreement(solved_runs, fast_all["failed"])
+    assert verdicts["fe_failed"] >= 3 and verdicts["agree"] >= 0.9 * len(solved_runs)
+    both = intact_in_both(solved_runs, fast_all)
+    rows = [solved_runs[k] for k in both]
     assert len(rows) >= 10
     fast = fast_model_results(rows)
     assert np.abs(fast["punch_force_N"] / _array(rows, "punch_force_N") - 1).max() < 0.12
