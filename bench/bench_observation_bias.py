@@ -41,7 +41,7 @@ WEIGHTS = ((5.0, 5.0), (2.0, 8.0), (8.0, 2.0))
 
 
 def fe_residuals(data_dir: Path, process: ProcessConfig, fitted_runs: set[str]) -> dict[float, np.ndarray]:
-    """friction -> (runs, 6, 4): FE - model of every intact FE run the model was not fitted to, per
+    """friction -> (runs, 6, 4): FE - model of every run both keep intact that the model was not fitted to, per
     stage row (row 0, the pre-stage, is known exactly), in the rows' units."""
     fe_config = fv.dataset_config(data_dir)
     rows = [r for r in fv.rescored(fv.load_runs(data_dir), fe_config)

@@ -563,12 +563,16 @@ def error_table(rows: Sequence[dict[str, Any]], fast: dict[str, np.ndarray],
     """Per observable, end quantity and reward term: mean/max absolute error vs FE, and relative error
     with the floors (`mean_rel`, `max_rel`; `RELATIVE_ERROR_FLOORS` unless `floors` says otherwise) and
     without (`mean_rel_unfloored`, `max_rel_unfloored`: divided by |FE value|, over the FE values that
-    are not zero, whose count `zero_fe_values` gives). `below_floor` counts the FE values the floor lifts."""
+    are not zero, whose count `zero_fe_values` gives). `below_floor` counts the FE values the floor lifts.
+    Stages a backend never reached (a part torn before the FE solver stopped) are left out; `values`
+    counts the pairs compared."""
     floors = {**RELATIVE_ERROR_FLOORS, **(floors or {})}
     table = {}
     for name in OBSERVABLES + END_QUANTITIES + REWARD_TERMS:
         ref = _array(rows, name).ravel()
-        err = np.abs(np.asarray(fast[name], dtype=float).ravel() - ref)
+        model = np.asarray(fast[name], dtype=float).ravel()
+        known = np.isfinite(ref) & np.isfinite(model)
+        ref, err = ref[known], np.abs(model[known] - ref[known])
         rel = err / np.maximum(np.abs(ref), floors[name])
         nonzero = ref != 0
         plain = err[nonzero] / np.abs(ref[nonzero])

@@ -30,7 +30,8 @@ def test_the_errors_are_fe_minus_model_of_the_held_out_intact_runs_per_friction(
     process = ProcessConfig().without_observation_bias()
     table = bench.fe_residuals(FE_DATA, process, fitted)
     held_out = [r for r in fv.load_runs(FE_DATA) if fv.solved(r) and r["kind"] != "mesh_check"
-                and r["run_id"] not in fitted and not r["failed"]]
+                and r["run_id"] not in fitted]
+    held_out = [held_out[k] for k in fv.intact_in_both(held_out, fv.fast_model_results(held_out, process))]
     assert sorted(table) == sorted({round(float(r["friction"]), 6) for r in held_out})
     assert sum(len(e) for e in table.values()) <= len(held_out)
     for errors in table.values():
